@@ -11,6 +11,7 @@ import pytest
 from app.commands import simulate
 from app.editing import EditSession, global_instances
 from pipeline.demo import generate, write_demo_project
+from pipeline.errors import ScanError
 from pipeline.superpoints import compute_superpoints
 
 
@@ -89,3 +90,36 @@ def test_two_gt_instances_in_one_proposed_instance_are_split():
     assert simulate.annotate(session, sem, ins) == 1  # one split, not a click per superpoint
     _, after = simulate.match_instances(ins, session.ins, session.sem, sem)
     assert after.min() >= simulate.TARGET_IOU
+
+
+def test_orders_average_the_clicks_by_store_size(tmp_path):
+    write_demo_project(tmp_path / "demo", points=3000)
+    out = tmp_path / "sim.json"
+    parser = argparse.ArgumentParser()
+    simulate.add_arguments(parser)
+    args = parser.parse_args(
+        ["--data", str(tmp_path / "demo" / "scans"), "--category", "Chair", "--detector", "simulated", "--orders", "3", "--json", str(out)]
+    )
+    assert simulate.run(args) == 0
+    result = json.loads(out.read_text())
+    rows = result["shapes"]
+    shapes = {r["id"] for r in rows}
+    assert result["orders"] == 3 and len(rows) == 3 * len(shapes) and len(shapes) >= 2
+    for k in range(3):  # every order labels every shape once, into an empty store
+        mine = [r for r in rows if r["order"] == k]
+        assert sorted(r["id"] for r in mine) == sorted(shapes) and [r["stored"] for r in mine] == list(range(len(shapes)))
+    for shape in shapes:  # from-nothing clicks do not depend on the order
+        assert len({r["scratch_clicks"] for r in rows if r["id"] == shape}) == 1
+    buckets = result["by_store_size"]
+    assert sum(b["labelings"] for b in buckets) == len(rows)
+    first = [r for r in rows if r["stored"] == 0]
+    assert buckets[0]["stored"] == "0" and buckets[0]["clicks"] == pytest.approx(np.mean([r["clicks"] for r in first]), abs=0.01)
+
+
+def test_zero_orders_is_a_clear_error(tmp_path):
+    write_demo_project(tmp_path / "demo", points=3000)
+    parser = argparse.ArgumentParser()
+    simulate.add_arguments(parser)
+    args = parser.parse_args(["--data", str(tmp_path / "demo" / "scans"), "--category", "Chair", "--orders", "0"])
+    with pytest.raises(ScanError, match="--orders 0"):
+        simulate.run(args)

@@ -8,6 +8,11 @@ next shape. The clicks go through the app's editing model (app.editing), the sam
 Each shape is also labeled from nothing (no proposal) on the same superpoints: shapes differ far
 more than store sizes do, so what a proposal saved shows in clicks against that shape's own
 from-nothing clicks.
+
+Which shape comes when decides most of one run's curve (from-nothing clicks range 22-107 within
+one category), so `--orders N` labels the category again in N-1 more seeded random orders, each
+into an empty store, and prints the clicks averaged by store size: what a user can expect from
+their k-th shape, whichever shapes they happen to label first.
 """
 
 from __future__ import annotations
@@ -31,43 +36,98 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detector", default=None, help="detector spec (default: prototype)")
     parser.add_argument("--limit", type=int, default=None, help="label at most this many shapes")
     parser.add_argument("--project", default=None, help="project folder for the store (default: a temporary one)")
+    parser.add_argument("--orders", type=int, default=1, help="label the shapes in this many orders (the file order, then seeded shuffles)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the shuffled orders")
     parser.add_argument("--json", dest="json_path", default=None, help="write the per-shape table as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
     from pipeline.detectors import DEFAULT_SPEC
     from pipeline.errors import ScanError
+    from pipeline.atomic import atomic_write_bytes
     from pipeline.evaluate import load_labeled, scan_files
 
     spec = args.detector or DEFAULT_SPEC
+    if args.orders < 1:
+        raise ScanError(f"--orders {args.orders}: label the shapes in at least one order")
     files = [f for f in scan_files(Path(args.data)) if _category(f) == args.category]
     if not files:
         raise ScanError(f"{args.data}: holds no labeled scans of category {args.category!r}; check --category")
     files = files[: args.limit] if args.limit else files
+    scans, ids = [load_labeled(f) for f in files], [f.stem for f in files]
+    rng = np.random.default_rng(args.seed)
+    orders = [np.arange(len(files))] + [rng.permutation(len(files)) for _ in range(args.orders - 1)]
+    scenes: dict[str, object] = {}  # each shape's views and superpoints, shared by the orders
+    scratch: dict[str, int] = {}  # each shape's from-nothing clicks, the same in every order
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        folder = Path(args.project) if args.project else Path(tmp) / "simulate"
-        rows = simulate([load_labeled(f) for f in files], [f.stem for f in files], args.category, spec, folder)
+        for k, order in enumerate(orders):
+            base = Path(args.project) if args.project else Path(tmp)
+            folder = base / ("simulate" if args.orders == 1 else f"simulate-order{k}")
+            log = print if args.orders == 1 else (lambda line, k=k: print(f"order {k}: {line}"))
+            picked = [int(i) for i in order]
+            shapes = [scans[i] for i in picked]
+            for row in simulate(shapes, [ids[i] for i in picked], args.category, spec, folder, log, scenes, scratch):
+                rows.append({**row, "order": k})
     result = {
         "category": args.category,
         "detector": spec,
+        "orders": args.orders,
         "shapes": rows,
         "mean_clicks": round(statistics.mean(r["clicks"] for r in rows), 2),
         "mean_scratch_clicks": round(statistics.mean(r["scratch_clicks"] for r in rows), 2),
+        "by_store_size": by_store_size(rows),
     }
-    print(f"{'shape':<24}{'clicks':>8}{'from nothing':>14}{'instances':>11}{'start mIoU':>12}")
-    for r in rows:
-        print(f"{r['id']:<24}{r['clicks']:>8}{r['scratch_clicks']:>14}{r['instances']:>11}{r['start_miou']:>12.3f}")
+    if args.orders == 1:
+        print(f"{'shape':<24}{'clicks':>8}{'from nothing':>14}{'instances':>11}{'start mIoU':>12}")
+        for r in rows:
+            print(f"{r['id']:<24}{r['clicks']:>8}{r['scratch_clicks']:>14}{r['instances']:>11}{r['start_miou']:>12.3f}")
+    print(f"{'shapes in store':<16}{'clicks':>8}{'from nothing':>14}{'saved':>8}{'start mIoU':>12}   ({args.orders} orders)")
+    for b in result["by_store_size"]:
+        print(f"{b['stored']:<16}{b['clicks']:>8.1f}{b['scratch_clicks']:>14.1f}{b['saved']:>8.0%}{b['start_miou']:>12.3f}")
     print(
-        f"mean clicks {result['mean_clicks']:.1f} over {len(rows)} shapes ({args.category}, {spec});"
+        f"mean clicks {result['mean_clicks']:.1f} over {len(rows)} labelings ({args.category}, {spec});"
         f" {result['mean_scratch_clicks']:.1f} labeling each from nothing"
     )
     if args.json_path:
-        Path(args.json_path).write_text(json.dumps(result, indent=1) + "\n")
+        atomic_write_bytes(args.json_path, (json.dumps(result, indent=1) + "\n").encode())
     return 0
 
 
-def simulate(scans, ids, category: str, spec: str, folder: Path, log=print) -> list[dict]:
-    """Label `scans` one after another in a project at `folder`; one row per shape."""
+def by_store_size(rows: list[dict]) -> list[dict]:
+    """Mean clicks of the shapes labeled with k shapes already in the store, k = 0, 1, 2-3, 4-7, ...
+
+    Buckets double in width so each holds enough labelings to average out which shapes they were.
+    "saved" is 1 - clicks / from-nothing clicks over the bucket's shapes."""
+    out = []
+    lo = 0
+    top = max(r["stored"] for r in rows)
+    while lo <= top:
+        hi = min(2 * lo - 1, top) if lo > 1 else lo
+        got = [r for r in rows if lo <= r["stored"] <= hi]
+        clicks = statistics.mean(r["clicks"] for r in got)
+        scratch = statistics.mean(r["scratch_clicks"] for r in got)
+        out.append(
+            {
+                "stored": f"{lo}" if hi == lo else f"{lo}-{hi}",
+                "labelings": len(got),
+                "clicks": round(clicks, 2),
+                "scratch_clicks": round(scratch, 2),
+                "saved": round(1 - clicks / scratch, 4) if scratch else 0.0,
+                "start_miou": round(statistics.mean(r["start_miou"] for r in got), 4),
+            }
+        )
+        lo = hi + 1
+    return out
+
+
+def simulate(
+    scans, ids, category: str, spec: str, folder: Path, log=print, scenes: dict | None = None, scratch: dict | None = None
+) -> list[dict]:
+    """Label `scans` one after another in a project at `folder`; one row per shape.
+
+    `scenes` and `scratch` (by shape id) keep each shape's prepared scene and from-nothing clicks
+    for another order of the same shapes: neither depends on the store."""
     from dataclasses import replace
 
     from app.editing import EditSession, global_instances
@@ -87,9 +147,13 @@ def simulate(scans, ids, category: str, spec: str, folder: Path, log=print) -> l
     worker = worker_token()
     rows = []
     try:
-        for scan, shape_id in zip(scans, ids):
+        scenes = {} if scenes is None else scenes
+        scratch = {} if scratch is None else scratch
+        for stored, (scan, shape_id) in enumerate(zip(scans, ids)):
             gt_sem, gt_ins = global_instances(scan.sem, scan.ins)
-            scene = prepare(scan)
+            if shape_id not in scenes:
+                scenes[shape_id] = prepare(scan)
+            scene = scenes[shape_id]
             newest = store.newest_prompt(category, spec)
             session = EditSession(scan, scene.superpoints, parts=parts)
             try:
@@ -100,7 +164,8 @@ def simulate(scans, ids, category: str, spec: str, folder: Path, log=print) -> l
             start = part_miou(session.sem, gt_sem, len(parts))
             clicks = annotate(session, gt_sem, gt_ins)
             # the same shape labeled from nothing: what the proposal saved on this shape
-            scratch = annotate(EditSession(scan, scene.superpoints, parts=parts), gt_sem, gt_ins)
+            if shape_id not in scratch:
+                scratch[shape_id] = annotate(EditSession(scan, scene.superpoints, parts=parts), gt_sem, gt_ins)
             store.push(replace(session.labeled_scan(), category=category), category, source=shape_id)
             job = store.claim_job(worker)
             if job is not None:
@@ -108,14 +173,15 @@ def simulate(scans, ids, category: str, spec: str, folder: Path, log=print) -> l
             rows.append(
                 {
                     "id": shape_id,
+                    "stored": stored,
                     "clicks": clicks,
                     "instances": int(gt_ins.max() + 1),
                     "start_miou": round(start, 4),
-                    "scratch_clicks": scratch,
+                    "scratch_clicks": scratch[shape_id],
                 }
             )
             prompt = "v" + str(newest[0]) if newest else "none"
-            log(f"{shape_id}: {clicks} clicks, {scratch} from nothing (start mIoU {start:.3f}, prompt {prompt})")
+            log(f"{shape_id}: {clicks} clicks, {scratch[shape_id]} from nothing (start mIoU {start:.3f}, prompt {prompt})")
     finally:
         store.close()
     return rows
