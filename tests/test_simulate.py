@@ -123,3 +123,19 @@ def test_zero_orders_is_a_clear_error(tmp_path):
     args = parser.parse_args(["--data", str(tmp_path / "demo" / "scans"), "--category", "Chair", "--orders", "0"])
     with pytest.raises(ScanError, match="--orders 0"):
         simulate.run(args)
+
+
+def test_a_proposed_piece_of_an_instance_is_merged_in_one_click():
+    scan = generate("Table", seed=1, points=3000)
+    sp = compute_superpoints(scan)
+    sem, ins = global_instances(scan.sem, scan.ins)
+    whole = simulate.annotate(EditSession(scan, sp, parts=scan.parts, labels=(sem, ins)), sem, ins)
+    session = EditSession(scan, sp, parts=scan.parts, labels=(sem, ins))
+    top = int(np.bincount(ins[sem == scan.parts.index("tabletop")]).argmax())
+    sps = [s for s in np.unique(sp.labels[ins == top]) if (ins[sp.labels == s] == top).all()]  # wholly top
+    assert len(sps) >= 6
+    session.assign(sps[: len(sps) // 2], part=int(scan.parts.index("tabletop")))  # half the top as a new instance
+    assert simulate.match_instances(ins, session.ins, session.sem, sem)[1].min() < simulate.TARGET_IOU
+    assert simulate.annotate(session, sem, ins) == whole + 1  # one merge, not a click per superpoint
+    _, after = simulate.match_instances(ins, session.ins, session.sem, sem)
+    assert after.min() >= simulate.TARGET_IOU

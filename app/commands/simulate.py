@@ -28,6 +28,8 @@ import numpy as np
 TARGET_IOU = 0.9
 MAX_CLICKS = 200
 MIN_REG = 0.005  # finest granularity the annotator will ask for
+MIN_FRAGMENT = 2  # superpoints of a proposed piece worth a merge (one is a plain click)
+FRAGMENT_INSIDE = 0.8  # share of a piece's points inside one GT instance for the merge to be right
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -192,7 +194,9 @@ def annotate(session, gt_sem: np.ndarray, gt_ins: np.ndarray, target: float = TA
 
     Like a sensible user it first looks at the proposal: one that gets more points wrong than
     starting from nothing would is undone (one click). A proposed instance that covers two GT
-    instances is split once (undone, at the cost of both clicks, when that did not help).
+    instances is split once (undone, at the cost of both clicks, when that did not help); a
+    proposed piece of several superpoints that lies inside another instance's GT instance is
+    merged into it (one click), not reassigned superpoint by superpoint.
     """
     clicks = 0
     if session.can_undo and _wrong(session, gt_sem, gt_ins).sum() > (gt_sem >= 0).sum():
@@ -212,6 +216,11 @@ def annotate(session, gt_sem: np.ndarray, gt_ins: np.ndarray, target: float = TA
             if match_instances(gt_ins, session.ins, session.sem, gt_sem)[1].sum() <= ious.sum():
                 session.undo()
                 clicks += 1
+            continue
+        piece = _fragment(session, gt_sem, gt_ins, match, ious, target)
+        if piece is not None:
+            session.merge(*piece)
+            clicks += 1
             continue
         sp = session.superpoints.labels
         wrong = _wrong(session, gt_sem, gt_ins, match)
@@ -248,6 +257,27 @@ def _wrong(session, gt_sem: np.ndarray, gt_ins: np.ndarray, match: np.ndarray | 
         match = match_instances(gt_ins, session.ins, session.sem, gt_sem)[0]
     wanted = np.where(gt_ins >= 0, match[np.maximum(gt_ins, 0)], -1) if len(match) else np.full(len(gt_ins), -1)
     return (session.sem != gt_sem) | ((gt_ins >= 0) & (session.ins != wanted)) | ((gt_ins < 0) & (session.ins >= 0))
+
+
+def _fragment(session, gt_sem, gt_ins, match, ious, target: float) -> tuple[int, int] | None:
+    """(keep, piece): an unmatched predicted instance of at least MIN_FRAGMENT superpoints, of the
+    right part, with FRAGMENT_INSIDE of its points in an unfinished GT instance matched to `keep`;
+    what a user merges rather than clicks superpoint by superpoint. None if there is none."""
+    labeled = session.ins >= 0
+    if not labeled.any():
+        return None
+    matched = set(match[match >= 0].tolist())
+    for p in np.unique(session.ins[labeled]):
+        if p in matched:
+            continue
+        at = session.ins == p
+        g = int(np.bincount(gt_ins[at] + 1).argmax()) - 1
+        if g < 0 or ious[g] >= target or match[g] < 0 or (gt_ins[at] == g).mean() < FRAGMENT_INSIDE:
+            continue
+        if session.sem[at][0] != gt_sem[gt_ins == g][0] or len(np.unique(session.superpoints.labels[at])) < MIN_FRAGMENT:
+            continue
+        return int(match[g]), int(p)
+    return None
 
 
 def _merged_instance(session, gt_sem, gt_ins, match, ious, target: float, tried: set[int]) -> int | None:
