@@ -192,14 +192,15 @@ def simulate(
 def annotate(session, gt_sem: np.ndarray, gt_ins: np.ndarray, target: float = TARGET_IOU, cap: int = MAX_CLICKS) -> int:
     """Click until every GT instance has IoU >= target; returns the clicks spent (at most `cap`).
 
-    Like a sensible user it first looks at the proposal: one that gets more points wrong than
-    starting from nothing would is undone (one click). A proposed instance that covers two GT
+    Like a sensible user it first looks at the proposal: one that would take more clicks to fix
+    than labeling from nothing (more superpoints mostly wrong than superpoints mostly of a part)
+    is undone (one click). A proposed instance that covers two GT
     instances is split once (undone, at the cost of both clicks, when that did not help); a
     proposed piece of several superpoints that lies inside another instance's GT instance is
     merged into it (one click), not reassigned superpoint by superpoint.
     """
     clicks = 0
-    if session.can_undo and _wrong(session, gt_sem, gt_ins).sum() > (gt_sem >= 0).sum():
+    if session.can_undo and _cost(session, _wrong(session, gt_sem, gt_ins)) > _cost(session, gt_sem >= 0):
         session.undo()
         clicks += 1
     stuck: set[int] = set()  # superpoints whose fix changes nothing (their wrong points are a minority)
@@ -249,6 +250,12 @@ def annotate(session, gt_sem: np.ndarray, gt_ins: np.ndarray, target: float = TA
             continue
         clicks += 1
     return clicks
+
+
+def _cost(session, todo: np.ndarray) -> int:
+    """Clicks a (N,) bool of points to fix would take: the superpoints mostly made of them."""
+    sp = session.superpoints
+    return int((np.bincount(sp.labels[todo], minlength=sp.count) * 2 > np.bincount(sp.labels, minlength=sp.count)).sum())
 
 
 def _wrong(session, gt_sem: np.ndarray, gt_ins: np.ndarray, match: np.ndarray | None = None) -> np.ndarray:
