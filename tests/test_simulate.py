@@ -114,6 +114,7 @@ def test_orders_average_the_clicks_by_store_size(tmp_path):
     assert sum(b["labelings"] for b in buckets) == len(rows)
     first = [r for r in rows if r["stored"] == 0]
     assert buckets[0]["stored"] == "0" and buckets[0]["clicks"] == pytest.approx(np.mean([r["clicks"] for r in first]), abs=0.01)
+    assert result["trend"] is None or result["trend"]["shapes"] == len(shapes)
 
 
 def test_zero_orders_is_a_clear_error(tmp_path):
@@ -139,3 +140,17 @@ def test_a_proposed_piece_of_an_instance_is_merged_in_one_click():
     assert simulate.annotate(session, sem, ins) == whole + 1  # one merge, not a click per superpoint
     _, after = simulate.match_instances(ins, session.ins, session.sem, sem)
     assert after.min() >= simulate.TARGET_IOU
+
+
+def test_trend_is_the_within_shape_slope_per_doubling_of_the_store():
+    rows = []
+    for shape, base in (("easy", 20), ("hard", 120)):  # shapes differ far more than store sizes do
+        for stored in (1, 3, 7):
+            clicks = base - 5 * np.log2(1 + stored)  # 5 clicks fewer each time the store doubles
+            rows.append({"id": shape, "stored": stored, "clicks": clicks + (1 if shape == "easy" and stored == 3 else 0), "scratch_clicks": base})
+    rows.append({"id": "easy", "stored": 0, "clicks": 500, "scratch_clicks": 20})  # no prompt yet: left out
+    t = simulate.trend(rows)
+    assert t["clicks_per_doubling"] == pytest.approx(-5, abs=0.3) and 0 < t["se"] < 1
+    assert t["labelings"] == 6 and t["shapes"] == 2
+    # each shape seen at one store size only (one order): no within-shape slope
+    assert simulate.trend([{"id": "a", "stored": 1, "clicks": 3, "scratch_clicks": 5}, {"id": "b", "stored": 2, "clicks": 1, "scratch_clicks": 5}]) is None

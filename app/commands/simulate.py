@@ -44,9 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pipeline.atomic import atomic_write_bytes
     from pipeline.detectors import DEFAULT_SPEC
     from pipeline.errors import ScanError
-    from pipeline.atomic import atomic_write_bytes
     from pipeline.evaluate import load_labeled, scan_files
 
     spec = args.detector or DEFAULT_SPEC
@@ -79,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
         "mean_clicks": round(statistics.mean(r["clicks"] for r in rows), 2),
         "mean_scratch_clicks": round(statistics.mean(r["scratch_clicks"] for r in rows), 2),
         "by_store_size": by_store_size(rows),
+        "trend": trend(rows),
     }
     if args.orders == 1:
         print(f"{'shape':<24}{'clicks':>8}{'from nothing':>14}{'instances':>11}{'start mIoU':>12}")
@@ -87,6 +88,12 @@ def run(args: argparse.Namespace) -> int:
     print(f"{'shapes in store':<16}{'clicks':>8}{'from nothing':>14}{'saved':>8}{'start mIoU':>12}   ({args.orders} orders)")
     for b in result["by_store_size"]:
         print(f"{b['stored']:<16}{b['clicks']:>8.1f}{b['scratch_clicks']:>14.1f}{b['saved']:>8.0%}{b['start_miou']:>12.3f}")
+    t = result["trend"]
+    if t is not None:
+        print(
+            f"same shape, store of 1+ shapes: {t['clicks_per_doubling']:+.1f} clicks (se {t['se']:.1f}) each time the store"
+            f" doubles, {t['share_of_from_nothing']:+.1%} of from-nothing clicks ({t['labelings']} labelings, {t['shapes']} shapes)"
+        )
     print(
         f"mean clicks {result['mean_clicks']:.1f} over {len(rows)} labelings ({args.category}, {spec});"
         f" {result['mean_scratch_clicks']:.1f} labeling each from nothing"
@@ -121,6 +128,39 @@ def by_store_size(rows: list[dict]) -> list[dict]:
         )
         lo = hi + 1
     return out
+
+
+def trend(rows: list[dict]) -> dict | None:
+    """How a shape's clicks change each time the store doubles, the shape held fixed.
+
+    A least-squares slope of clicks on log2(1 + shapes stored) within each shape (shape fixed
+    effects: each shape's own mean is taken out), over labelings with at least one stored shape,
+    so it says whether a bigger store helps, not merely whether any prompt beats none; its
+    standard error is the textbook one. Needs shapes labeled at several store sizes (--orders 2+);
+    None otherwise."""
+    rows = [r for r in rows if r["stored"] >= 1]
+    ids = sorted({r["id"] for r in rows})
+    if len(rows) <= len(ids) + 1:
+        return None
+    shape = np.array([ids.index(r["id"]) for r in rows])
+    y = np.array([r["clicks"] for r in rows], np.float64)
+    x = np.log2(1 + np.array([r["stored"] for r in rows], np.float64))
+    count = np.bincount(shape)
+    y = y - (np.bincount(shape, y) / count)[shape]
+    x = x - (np.bincount(shape, x) / count)[shape]
+    if x @ x == 0:
+        return None
+    slope = float(x @ y / (x @ x))
+    residual = y - slope * x
+    se = float(np.sqrt(residual @ residual / (len(rows) - len(ids) - 1) / (x @ x)))
+    scratch = statistics.mean(r["scratch_clicks"] for r in rows)
+    return {
+        "clicks_per_doubling": round(slope, 3),
+        "se": round(se, 3),
+        "share_of_from_nothing": round(slope / scratch, 4) if scratch else 0.0,
+        "labelings": len(rows),
+        "shapes": len(ids),
+    }
 
 
 def simulate(
