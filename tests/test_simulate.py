@@ -50,14 +50,17 @@ def test_from_nothing_the_clicks_reach_the_target_where_superpoints_allow(kettle
     assert session.reg < 0.05  # it moved the granularity slider when superpoints were too coarse
 
 
-def test_the_command_writes_its_json(tmp_path):
+def _demo_args(tmp_path, *extra: str) -> argparse.Namespace:
+    """`partslip simulate` arguments over a fresh tiny demo project, plus `extra`."""
     write_demo_project(tmp_path / "demo", points=3000)
-    out = tmp_path / "sim.json"
     parser = argparse.ArgumentParser()
     simulate.add_arguments(parser)
-    args = parser.parse_args(
-        ["--data", str(tmp_path / "demo" / "scans"), "--category", "Kettle", "--detector", "simulated", "--json", str(out)]
-    )
+    return parser.parse_args(["--data", str(tmp_path / "demo" / "scans"), *extra])
+
+
+def test_the_command_writes_its_json(tmp_path):
+    out = tmp_path / "sim.json"
+    args = _demo_args(tmp_path, "--category", "Kettle", "--detector", "simulated", "--json", str(out))
     assert simulate.run(args) == 0
     result = json.loads(out.read_text())
     assert result["category"] == "Kettle" and result["detector"] == "simulated"
@@ -93,13 +96,8 @@ def test_two_gt_instances_in_one_proposed_instance_are_split():
 
 
 def test_orders_average_the_clicks_by_store_size(tmp_path):
-    write_demo_project(tmp_path / "demo", points=3000)
     out = tmp_path / "sim.json"
-    parser = argparse.ArgumentParser()
-    simulate.add_arguments(parser)
-    args = parser.parse_args(
-        ["--data", str(tmp_path / "demo" / "scans"), "--category", "Chair", "--detector", "simulated", "--orders", "3", "--json", str(out)]
-    )
+    args = _demo_args(tmp_path, "--category", "Chair", "--detector", "simulated", "--orders", "3", "--json", str(out))
     assert simulate.run(args) == 0
     result = json.loads(out.read_text())
     rows = result["shapes"]
@@ -118,10 +116,7 @@ def test_orders_average_the_clicks_by_store_size(tmp_path):
 
 
 def test_zero_orders_is_a_clear_error(tmp_path):
-    write_demo_project(tmp_path / "demo", points=3000)
-    parser = argparse.ArgumentParser()
-    simulate.add_arguments(parser)
-    args = parser.parse_args(["--data", str(tmp_path / "demo" / "scans"), "--category", "Chair", "--orders", "0"])
+    args = _demo_args(tmp_path, "--category", "Chair", "--orders", "0")
     with pytest.raises(ScanError, match="--orders 0"):
         simulate.run(args)
 

@@ -9,8 +9,8 @@ Each shape is also labeled from nothing (no proposal) on the same superpoints: s
 more than store sizes do, so what a proposal saved shows in clicks against that shape's own
 from-nothing clicks.
 
-Which shape comes when decides most of one run's curve (from-nothing clicks range 22-107 within
-one category), so `--orders N` labels the category again in N-1 more seeded random orders, each
+Which shape comes when decides most of one run's curve (from-nothing clicks range 21-124 within
+Bottle alone), so `--orders N` labels the category again in N-1 more seeded random orders, each
 into an empty store, and prints the clicks averaged by store size: what a user can expect from
 their k-th shape, whichever shapes they happen to label first.
 """
@@ -63,8 +63,8 @@ def run(args: argparse.Namespace) -> int:
     scratch: dict[str, int] = {}  # each shape's from-nothing clicks, the same in every order
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
+        base = Path(args.project) if args.project else Path(tmp)
         for k, order in enumerate(orders):
-            base = Path(args.project) if args.project else Path(tmp)
             folder = base / ("simulate" if args.orders == 1 else f"simulate-order{k}")
             log = print if args.orders == 1 else (lambda line, k=k: print(f"order {k}: {line}"))
             picked = [int(i) for i in order]
