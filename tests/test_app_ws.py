@@ -314,3 +314,26 @@ def _meta_text() -> str:
     from pathlib import Path
 
     return (Path(__file__).resolve().parents[1] / "pipeline" / "data" / "partnete_meta.json").read_text()
+
+
+class _Evil:
+    """Unpickling this runs code: it would create the marker file."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (exec, (f"open({self.marker!r}, 'w').close()",))
+
+
+def test_review_of_a_pickled_object_file_runs_nothing(studio, tmp_path):
+    c = connect(studio)
+    marker = tmp_path / "ran.txt"
+    evil = np.empty(1, dtype=object)
+    evil[0] = _Evil(marker)
+    np.save(tmp_path / "evil.npy", evil, allow_pickle=True)
+    c.set_value("Prediction file", str(tmp_path / "evil.npy"))
+    c.click_button("Review against ground truth")
+    c.wait(lambda: any(n.get("title") == "Cannot do that" and "evil.npy" in n.get("body", "") for n in c.notifications), 10, "error")
+    assert not marker.exists()
+    c.close()

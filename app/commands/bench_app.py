@@ -115,6 +115,14 @@ def _timed_studio():
             self.click_ms: list[float] = []
             self.click_changed: list[bool] = []
             self.load_ms: list[float] = []
+            self._load_t0 = time.perf_counter()
+            load = self.controller.load  # the panels call the controller's load: time it there
+
+            def timed_load(view, key: str) -> None:
+                self._load_t0 = time.perf_counter()
+                load(view, key)
+
+            self.controller.load = timed_load
 
         def _on_click(self, event) -> None:
             self._time_click(super()._on_click, event)
@@ -133,9 +141,5 @@ def _timed_studio():
         def _frame_camera(self, view) -> None:  # the scan has been queued when load frames the camera
             self.load_ms.append(1000 * (time.perf_counter() - self._load_t0))
             super()._frame_camera(view)
-
-        def load(self, view, key: str) -> None:
-            self._load_t0 = time.perf_counter()
-            super().load(view, key)
 
     return TimedStudio

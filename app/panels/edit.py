@@ -1,0 +1,97 @@
+"""Propose and Edit panels: Propose (progress, stage), color mode, tools, undo / redo,
+granularity, hide / isolate / show all."""
+
+from __future__ import annotations
+
+import viser
+
+from app.controller import DEFAULT_REG
+from app.tools import TOOLS
+from app.panels import bind
+from pipeline import palette
+
+GRANULARITY = (0.01, 0.3)  # cut-pursuit regularization range of the slider
+
+
+def build(controller, view) -> None:
+    gui, g = view.client.gui, view.gui
+    with gui.add_folder("Propose"):
+        g["propose"] = gui.add_button("Propose", icon=viser.Icon.WAND, color="blue")
+        g["progress"] = gui.add_progress_bar(0.0, visible=False)
+        g["stage"] = gui.add_markdown("")
+        g["color"] = gui.add_dropdown("Color by", palette.COLOR_MODES, initial_value="part")
+    with gui.add_folder("Edit"):
+        g["tool"] = gui.add_button_group("Tool", TOOLS)
+        g["help"] = gui.add_markdown("Click: apply tool. Ctrl+click: erase. Shift+drag: assign a rectangle.")
+        g["undo"] = gui.add_button("Undo", icon=viser.Icon.ARROW_BACK_UP, disabled=True)
+        g["redo"] = gui.add_button("Redo", icon=viser.Icon.ARROW_FORWARD_UP, disabled=True)
+        g["granularity"] = gui.add_slider("Granularity", GRANULARITY[0], GRANULARITY[1], 0.01, DEFAULT_REG,
+                                          hint="cut-pursuit regularization: larger = coarser superpoints")
+        g["hide_part"] = gui.add_dropdown("Part", ("(none)",))
+        g["hide"] = gui.add_button("Hide part")
+        g["isolate"] = gui.add_button("Isolate part")
+        g["show_all"] = gui.add_button("Show all")
+
+    def propose() -> None:
+        bar, stage = g["progress"], g["stage"]
+        bar.visible, bar.value, bar.animated = True, 0.0, True
+
+        def progress(fraction: float, what: str) -> None:
+            bar.value = 100.0 * fraction
+            stage.content = f"Propose: {what}"
+
+        try:
+            _, segmentation, version = controller.propose(view, progress)
+            stage.content = (
+                f"Proposed {segmentation.instances} instances with {controller.detector_spec}"
+                f" (prompt {'v' + str(version) if version is not None else 'untuned'})."
+            )
+        finally:
+            bar.animated, bar.visible = False, False
+
+    def granularity() -> None:
+        reg = g["granularity"].value
+        if view.session is None or abs(view.session.reg - reg) < 1e-9:
+            return
+        note = view.client.add_notification("Re-cutting superpoints", f"regularization {reg:.2f}", loading=True,
+                                            with_close_button=False)
+        try:
+            controller.granularity(view, reg)
+        finally:
+            note.remove()
+
+    g["propose"].on_click(bind(view, propose))
+    g["color"].on_update(bind(view, lambda: controller.set_mode(view, g["color"].value)))
+    g["tool"].on_click(bind(view, lambda: controller.set_tool(view, g["tool"].value)))
+    g["undo"].on_click(bind(view, lambda: controller.undo(view)))
+    g["redo"].on_click(bind(view, lambda: controller.redo(view)))
+    g["granularity"].on_update(bind(view, granularity))
+    g["hide"].on_click(bind(view, lambda: controller.hide(view, g["hide_part"].value, isolate=False)))
+    g["isolate"].on_click(bind(view, lambda: controller.hide(view, g["hide_part"].value, isolate=True)))
+    g["show_all"].on_click(bind(view, lambda: controller.show_all(view)))
+    gui.add_command("Undo", hotkey="z", modifier="cmd/ctrl").on_trigger(bind(view, lambda: controller.undo(view)))
+    gui.add_command("Redo", hotkey="y", modifier="cmd/ctrl").on_trigger(bind(view, lambda: controller.redo(view)))
+
+    def history(view) -> None:
+        session = view.session
+        if session is None:
+            return
+        g["undo"].disabled = not session.can_undo
+        g["redo"].disabled = not session.can_redo
+        if abs(g["granularity"].value - session.reg) > 1e-9:
+            g["granularity"].value = round(session.reg, 3)
+
+    def parts(view) -> None:
+        names = tuple(view.session.parts) if view.session else ()
+        if tuple(g["hide_part"].options) != (names or ("(none)",)):
+            g["hide_part"].options = names or ("(none)",)
+        history(view)
+
+    def tool(view) -> None:
+        if g["tool"].value != view.tool:
+            g["tool"].value = view.tool
+
+    view.on("session", parts)
+    view.on("parts", parts)
+    view.on("labels", history)
+    view.on("active", tool)
