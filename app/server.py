@@ -16,6 +16,7 @@ import time
 import traceback
 from pathlib import Path
 
+import numpy as np
 import viser
 
 from app import camera as cameras
@@ -115,6 +116,7 @@ class Studio:
         view.on("shown", self.reshow)
         view.on("edit", self._edited)
         view.on("frame", self._frame)
+        client.camera.on_update(lambda camera: guard(view, self._camera_reported, view))
         build_all(self.controller, view)
         keys = self.controller.scan_keys()
         if keys:
@@ -139,13 +141,28 @@ class Studio:
         self._frame_camera(view)
 
     def _frame_camera(self, view: ClientView) -> None:
-        cameras.frame_scan(view.client.camera)
+        """Fit what the tab shows (view.focus, else the shown points) inside the free canvas."""
+        idx = view.focus if view.focus is not None and len(view.focus) else view.shown
+        xyz = view.info.scan.xyz if len(idx) == view.info.scan.n else view.info.scan.xyz[idx]
+        view.fitted = cameras.fit(view.client.camera, xyz)
 
     def _frame(self, view: ClientView) -> None:
-        if view.focus is None or not len(view.focus):
+        if view.info is not None:
             self._frame_camera(view)
-        else:
-            cameras.frame_points(view.client.camera, view.info.scan.xyz[view.focus])
+
+    def _camera_reported(self, view: ClientView) -> None:
+        """Fit again when the last fit guessed the canvas (the first report arrives after the first
+        load) or the canvas changed size while the camera was still where the fit put it."""
+        if view.fitted is None or view.info is None:
+            return
+        position, canvas = view.fitted
+        now = cameras.canvas_of(view.client.camera)
+        if not now.reported:
+            return
+        resized = (now.width, now.height) != (canvas.width, canvas.height)
+        untouched = np.allclose(view.client.camera.position, position, atol=1e-4)
+        if not canvas.reported or (resized and untouched):
+            self._frame_camera(view)
 
     def recolor(self, view: ClientView) -> None:
         with view.lock:

@@ -54,6 +54,7 @@ class ClientView:
     review: np.ndarray | None = None  # (N,) bool wrong points when reviewing a prediction
     review_rows: list[tuple[str, float]] = field(default_factory=list)  # (part, IoU 0-1), worst first
     status: str = "No scan loaded."
+    fitted: tuple | None = None  # (camera position, app.camera.Canvas) of the last fit
     cloud: object | None = None
     cache: tuple[str, int, np.ndarray] | None = None  # (color mode, session version, (N, 3) colors)
     gui: dict = field(default_factory=dict)  # the panels' handles, by name

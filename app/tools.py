@@ -137,8 +137,15 @@ class ToolActions:
         view.emit("shown")
 
     def show_all(self, view: ClientView) -> None:
+        """Every point again, and the camera back on the whole scan (after isolate / worst part)."""
         if view.info is not None:
             self.show(view, np.arange(view.info.scan.n))
+            self.fit_view(view)
+
+    def fit_view(self, view: ClientView) -> None:
+        """Frame the shown points inside the canvas the panel leaves free."""
+        view.focus = None
+        view.emit("frame")
 
     def hide(self, view: ClientView, part: str, isolate: bool) -> None:
         session = view.session

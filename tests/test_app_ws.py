@@ -337,3 +337,51 @@ def test_review_of_a_pickled_object_file_runs_nothing(studio, tmp_path):
     c.wait(lambda: any(n.get("title") == "Cannot do that" and "evil.npy" in n.get("body", "") for n in c.notifications), 10, "error")
     assert not marker.exists()
     c.close()
+
+
+def _inside_free_canvas(view, xyz, width, height) -> bool:
+    from app.camera import PANEL_PAD_PX, PANEL_PX, projected_extent
+
+    lo, hi = projected_extent(view.client.camera, xyz)
+    right = width if width < 576 else width - PANEL_PX - 2 * PANEL_PAD_PX
+    return bool((lo >= 0).all() and hi[0] <= right and hi[1] <= height)
+
+
+@pytest.mark.parametrize("size", [(1400, 900), (900, 1000), (500, 800)])
+def test_load_fits_the_scan_beside_the_panel(studio, size):
+    width, height = size
+    c = ViserClient(studio.port)
+    c.camera((0.1, 0.1, 0.4), (0, 0, 0), width=width, height=height)  # too close: the chair overflows
+    ready(c)
+    view = next(iter(studio.views.values()))
+    xyz = view.info.scan.xyz
+    c.wait(lambda: _inside_free_canvas(view, xyz, width, height), 10, "the fitted camera")
+    # not a tiny speck either: the sphere takes most of the free canvas's smaller side
+    lo, hi = __import__("app.camera", fromlist=["projected_extent"]).projected_extent(view.client.camera, xyz)
+    free = width if width < 576 else width - 414
+    assert (hi - lo).max() > 0.5 * min(free, height)
+    c.close()
+
+
+def test_fit_view_button_key_and_show_all_reframe(studio):
+    c = connect(studio)
+    view = next(iter(studio.views.values()))
+    xyz = view.info.scan.xyz
+    c.camera((0.05, 0.05, 0.3), (0, 0, 0))
+    c.wait(lambda: np.allclose(view.client.camera.position, (0.05, 0.05, 0.3)), 5, "the moved camera")
+    assert not _inside_free_canvas(view, xyz, 800, 800)
+    c.trigger_command("Fit view")  # the F key
+    c.wait(lambda: _inside_free_canvas(view, xyz, 800, 800), 5, "fit by key")
+    c.camera((0.05, 0.05, 0.3), (0, 0, 0))
+    c.wait(lambda: np.allclose(view.client.camera.position, (0.05, 0.05, 0.3)), 5, "the moved camera")
+    c.click_button("Fit view")
+    c.wait(lambda: _inside_free_canvas(view, xyz, 800, 800), 5, "fit by button")
+    s = session_of(studio, c)
+    c.set_value("Part", "seat")
+    c.click_button("Isolate part")
+    c.wait(lambda: len(c.points()) == (s.sem == s.parts.index("seat")).sum(), 5, "isolate")
+    c.camera((0.05, 0.05, 0.3), (0, 0, 0))
+    c.wait(lambda: np.allclose(view.client.camera.position, (0.05, 0.05, 0.3)), 5, "the moved camera")
+    c.click_button("Show all")
+    c.wait(lambda: len(c.points()) == POINTS and _inside_free_canvas(view, xyz, 800, 800), 5, "show all refits")
+    c.close()

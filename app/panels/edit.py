@@ -31,6 +31,7 @@ def build(controller, view) -> None:
         g["hide"] = gui.add_button("Hide part")
         g["isolate"] = gui.add_button("Isolate part")
         g["show_all"] = gui.add_button("Show all")
+        g["fit"] = gui.add_button("Fit view", icon=viser.Icon.FOCUS_CENTERED, hint="frame the shown points (key F)")
 
     def propose() -> None:
         bar, stage = g["progress"], g["stage"]
@@ -69,6 +70,8 @@ def build(controller, view) -> None:
     g["hide"].on_click(bind(view, lambda: controller.hide(view, g["hide_part"].value, isolate=False)))
     g["isolate"].on_click(bind(view, lambda: controller.hide(view, g["hide_part"].value, isolate=True)))
     g["show_all"].on_click(bind(view, lambda: controller.show_all(view)))
+    g["fit"].on_click(bind(view, lambda: controller.fit_view(view)))
+    gui.add_command("Fit view", hotkey="F").on_trigger(bind(view, lambda: controller.fit_view(view)))
     gui.add_command("Undo", hotkey="z", modifier="cmd/ctrl").on_trigger(bind(view, lambda: controller.undo(view)))
     gui.add_command("Redo", hotkey="y", modifier="cmd/ctrl").on_trigger(bind(view, lambda: controller.redo(view)))
 
