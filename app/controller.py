@@ -59,6 +59,7 @@ class Controller(ToolActions):
         self._scene_locks: dict[str, threading.Lock] = {}
         self._detector = None
         self._store_handle = None
+        self._pushed_versions: dict[str, int] = {}  # scan -> session version the store holds
         self._lock = threading.RLock()
 
     def close(self) -> None:
@@ -79,23 +80,28 @@ class Controller(ToolActions):
     def scan_keys(self) -> list[str]:
         return [p.name for p in self.project.scan_paths()]
 
-    def scan_status(self, key: str, pushed: set[str] | None = None) -> str:
-        """pushed (in the store), edited (has an autosave), new."""
-        if key in (self.pushed_sources() if pushed is None else pushed):
-            return "pushed"
-        if (self.project.autosave_dir / f"{key}.npz").exists():
-            return "edited"
-        return "new"
+    def scan_status(self, key: str, pushed: dict[str, str] | None = None) -> str:
+        """pushed (the store holds its current labels), edited (changed since, or never pushed
+        but has an autosave), new."""
+        pushed = self.pushed_sources() if pushed is None else pushed
+        autosave = self.project.autosave_dir / f"{key}.npz"
+        session = self.registry.loaded().get(key)
+        if key in pushed:
+            if session is not None and key in self._pushed_versions:
+                return "pushed" if session.version == self._pushed_versions[key] else "edited"
+            return "edited" if autosave.exists() and autosave.stat().st_mtime > _timestamp(pushed[key]) else "pushed"
+        return "edited" if autosave.exists() or (session is not None and session.version > 0) else "new"
 
     def scan_statuses(self) -> list[tuple[str, str]]:
         pushed = self.pushed_sources()
         return [(k, self.scan_status(k, pushed)) for k in self.scan_keys()]
 
-    def pushed_sources(self) -> set[str]:
+    def pushed_sources(self) -> dict[str, str]:
+        """Source scan name -> when the store last took its labels (ISO time)."""
         try:
-            return {str(s.source) for s in self._store().shapes()}
+            return {str(s.source): s.updated for s in self._store().shapes() if s.source}
         except (ImportError, PartslipError):
-            return set()
+            return {}
 
     def categories(self) -> tuple[str, ...]:
         return tuple(sorted(set(_meta()) | set(self.project.categories)))
@@ -186,6 +192,8 @@ class Controller(ToolActions):
             if view.key != key:
                 return
             view.session = session
+        if key not in self._pushed_versions and self.scan_status(key) == "pushed":
+            self._pushed_versions[key] = session.version  # loaded as the store holds it
         view.emit("session")
         notes = "; ".join(info.scan.notices)
         self.set_status(view, f"**{key}**: {info.scan.n:,} points, {session.superpoints.count} superpoints" + (f" ({notes})" if notes else ""))
@@ -210,7 +218,10 @@ class Controller(ToolActions):
         with tempfile.TemporaryDirectory() as tmp:
             probe = Path(tmp) / name
             probe.write_bytes(content)
-            scan = load_scan(probe)  # raises ScanError for unreadable files: nothing is saved
+            try:
+                scan = load_scan(probe)  # raises ScanError for unreadable files: nothing is saved
+            except PartslipError as exc:  # name the user's file, not the temporary copy
+                raise type(exc)(str(exc).replace(str(probe), f"upload {name}").replace(tmp, "")) from None
         atomic_write_bytes(target, content)
         with self._lock:
             self._infos[name] = ScanInfo(scan, point_spacing(scan.xyz))
@@ -247,8 +258,11 @@ class Controller(ToolActions):
             raise ScanError("no scan loaded: pick a scan, label it, then Push")
         if not category:
             raise ScanError(f"{view.key}: choose a category before pushing, so the store knows what to tune")
-        scan = replace(session.labeled_scan(), category=category)
+        session.flush()  # the autosave is older than the push: a restart still says "pushed"
+        with session.lock:
+            version, scan = session.version, replace(session.labeled_scan(), category=category)
         shape_id = self._store().push(scan, category, source=view.key)
+        self._pushed_versions[view.key] = version
         self.emit_all("scans")
         self.emit_all("store")
         return shape_id
@@ -319,6 +333,15 @@ def read_prediction(path: Path, n: int) -> np.ndarray:
     if sem.shape != (n,):
         raise ScanError(f"{path}: {sem.shape[0]} labels for a scan of {n} points; is it the prediction of this scan?")
     return sem
+
+
+def _timestamp(iso: str) -> float:
+    from datetime import datetime
+
+    try:
+        return datetime.fromisoformat(iso).timestamp()
+    except (TypeError, ValueError):
+        return 0.0
 
 
 @functools.lru_cache(maxsize=1)

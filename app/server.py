@@ -27,6 +27,7 @@ from app.picking import Camera
 
 log = logging.getLogger("partslip.app")
 STATUS_PERIOD_S = 2.0
+REMEMBER_TIMEOUT_S = 3.0
 
 
 class Studio:
@@ -117,10 +118,30 @@ class Studio:
         view.on("edit", self._edited)
         view.on("frame", self._frame)
         client.camera.on_update(lambda camera: guard(view, self._camera_reported, view))
+        view.on("scan", self._remember)
         build_all(self.controller, view)
+        # Ask the browser which scan it showed before a reload; viser reads the answer only
+        # after this connect handler returns, so the first load runs in its own thread.
+        threading.Thread(target=self._first_load, args=(view,), name="first load", daemon=True).start()
+
+    def _first_load(self, view: ClientView) -> None:
         keys = self.controller.scan_keys()
         if keys:
-            guard(view, self.controller.load, view, keys[0])
+            remembered = self._remembered(view)
+            guard(view, self.controller.load, view, remembered if remembered in keys else keys[0])
+
+    def _storage_key(self) -> str:
+        return f"partslip-scan:{self.controller.project.folder}"
+
+    def _remember(self, view: ClientView) -> None:
+        """The browser keeps which scan it shows (localStorage), so a reload opens that one."""
+        view.client.local_storage.set_item(self._storage_key(), view.key)
+
+    def _remembered(self, view: ClientView) -> str | None:
+        try:
+            return view.client.local_storage.get_item(self._storage_key(), timeout=REMEMBER_TIMEOUT_S)
+        except (RuntimeError, TimeoutError):  # storage blocked, or an old client: the first scan
+            return None
 
     def _guard_connect(self, fn):
         @functools.wraps(fn)

@@ -47,7 +47,10 @@ def decode_frame(frame: bytes) -> list[dict]:
 class ViserClient:
     """Connects to a viser server, records its state, sends GUI / pointer / camera / upload messages."""
 
-    def __init__(self, port: int, host: str = "127.0.0.1", timeout: float = 30.0) -> None:
+    def __init__(self, port: int, host: str = "127.0.0.1", timeout: float = 30.0, storage: dict | None = None) -> None:
+        """`storage` is the browser's localStorage; pass the same dict to a second client to
+        play a reload of the same browser."""
+        self.storage: dict[str, str] = {} if storage is None else storage
         self.ws = connect(f"ws://{host}:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None, open_timeout=timeout)
         self.gui: dict[str, dict] = {}  # uuid -> {"type", "props", "value"}
         self.scene: dict[str, dict] = {}  # name -> props
@@ -79,7 +82,8 @@ class ViserClient:
     def _apply(self, m: dict) -> None:
         kind = m["type"]
         if kind.startswith("Gui") and "uuid" in m and "props" in m:
-            self.gui[m["uuid"]] = {"type": kind, "props": dict(m["props"]), "value": m.get("value")}
+            self.gui[m["uuid"]] = {"type": kind, "props": dict(m["props"]), "value": m.get("value"),
+                                   "container": m.get("container_uuid")}
         elif kind == "GuiUpdateMessage" and m["uuid"] in self.gui:
             for k, v in m["updates"].items():
                 if k == "value":
@@ -98,6 +102,13 @@ class ViserClient:
             self.notifications.append(dict(m["props"]))
         elif kind == "RegisterCommandMessage":
             self.commands[m["uuid"]] = dict(m["props"])
+        elif kind == "LocalStorageSetItemMessage":
+            self.storage[m["key"]] = m["value"]
+        elif kind == "LocalStorageRemoveItemMessage":
+            self.storage.pop(m["key"], None)
+        elif kind == "LocalStorageGetItemRequestMessage":
+            self.send({"type": "LocalStorageGetItemResponseMessage", "value": self.storage.get(m["key"]),
+                       "error": None, "request_uuid": m["request_uuid"]})
 
     def wait(self, predicate: Callable[[], Any], timeout: float = 30.0, what: str = "condition") -> Any:
         deadline = time.monotonic() + timeout
@@ -155,6 +166,11 @@ class ViserClient:
 
     def click_button(self, label: str) -> None:
         self.send({"type": "GuiUpdateMessage", "uuid": self.find(label), "updates": {"value": True}})
+
+    def submit(self, label: str) -> None:
+        """Press Enter in the text input with this label: submits the form it sits in."""
+        form = self.gui[self.find(label)]["container"]
+        self.send({"type": "GuiFormSubmitMessage", "uuid": form})
 
     def trigger_command(self, label: str) -> None:
         uid = next(u for u, p in self.commands.items() if p.get("label") == label)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import re
 import shutil
+import tempfile
 
 import numpy as np
 import pytest
@@ -58,6 +59,13 @@ def front_point(client: ViserClient, studio: Studio, xy=(0.0, 0.0)) -> tuple[int
     return point, origin, direction
 
 
+def part_buttons(client: ViserClient) -> list[str]:
+    """Labels of the per-part buttons ("1 arm", ...), top to bottom."""
+    with client._cond:
+        rows = [c["props"] for c in client.gui.values() if c["type"] == "GuiButtonMessage" and re.match(r"\d+ ", c["props"]["label"])]
+    return [p["label"] for p in sorted(rows, key=lambda p: p["order"])]
+
+
 def changed(client: ViserClient, before: np.ndarray) -> bool:
     now = client.colors()
     return now.shape != before.shape or not np.array_equal(now, before)
@@ -72,7 +80,7 @@ def test_load_shows_the_scan_centered_and_colored_by_its_labels(studio):
     colors = c.colors()
     assert len(np.unique(colors, axis=0)) >= 4  # part colors, not one flat color
     assert "arm" in c.texts() and "wheel" in c.texts()  # the legend
-    assert c.props("Active part")["options"][0] == "1 arm"
+    assert part_buttons(c)[0] == "1 arm"
     # Load another scan through the dropdown.
     kettle = next(o for o in c.props("Scan")["options"] if o.startswith("Kettle_0"))
     c.set_value("Scan", kettle)
@@ -100,7 +108,7 @@ def test_parts_text_and_category_suggestions_are_remembered(studio):
     assert json.loads((studio.project.folder / "project.json").read_text())["categories"]["Chair"][-1] == "headrest"
     s = session_of(studio, c)
     assert s.parts[0] == "back" and (s.sem >= 0).any()  # labels followed their names
-    assert c.props("Active part")["options"][5] == "6 headrest"
+    c.wait(lambda: part_buttons(c)[5:] == ["6 headrest"], 5, "the headrest button")
     c.close()
 
 
@@ -110,15 +118,15 @@ def test_click_assigns_ctrl_click_erases_undo_redo(studio):
     point, origin, direction = front_point(c, studio)
     sp = s.superpoint_at(point)
     members = s.points_of([sp])
-    c.set_value("Active part", "4 seat")
-    c.wait(lambda: "font-weight:700" in c.texts() and "4. seat" in c.texts(), 5, "active part")
+    c.click_button("4 seat")
+    c.wait(lambda: next(iter(studio.views.values())).active_part == 3, 5, "active part")
     before = c.colors()
-    c.set_value("Active part", "5 wheel")
+    c.click_button("5 wheel")
     c.wait(lambda: studio.views and next(iter(studio.views.values())).active_part == 4, 5, "active part set")
     c.click_scene(origin, direction)
     c.wait(lambda: (s.sem[members] == 4).all(), 10, "assignment")
     c.wait(lambda: changed(c, before), 10, "recolor")
-    assert not c.props("Undo")["disabled"]
+    c.wait(lambda: not c.props("Undo")["disabled"], 5, "undo enabled")  # the panel thread follows the recolor
     after_assign = c.colors()
     c.click_scene(origin, direction, modifier="cmd/ctrl")
     c.wait(lambda: (s.sem[members] == -1).all(), 10, "erase")
@@ -141,7 +149,7 @@ def test_hotkeys_choose_the_active_part(studio):
 def test_shift_rectangle_assigns_every_visible_superpoint_inside(studio):
     c = connect(studio)
     s = session_of(studio, c)
-    c.set_value("Active part", "2 back")
+    c.click_button("2 back")
     c.camera((0.0, 0.0, 2.5), (0.0, 0.0, 0.0))
     c.wait(lambda: np.allclose(next(iter(studio.views.values())).client.camera.position, (0, 0, 2.5)), 5, "camera")
     before = (s.sem == 1).sum()
@@ -243,6 +251,8 @@ def test_bad_upload_notifies_and_changes_nothing(studio):
     points = c.points()
     c.upload("Upload scan", "junk.ply", b"\x00\x01 not a ply at all" * 50)
     c.wait(lambda: any(n.get("title") == "Cannot do that" and "junk.ply" in n.get("body", "") for n in c.notifications), 10, "error")
+    body = next(n["body"] for n in c.notifications if "junk.ply" in n.get("body", ""))
+    assert body.startswith("upload junk.ply:") and tempfile.gettempdir() not in body  # the user's name, no temp path
     studio.upload_limit = 1000
     c.upload("Upload scan", "big.xyz", b"0 0 0\n" * 400)
     c.wait(lambda: any("limit" in n.get("body", "") for n in c.notifications), 10, "size error")
@@ -259,6 +269,9 @@ def test_good_upload_is_added_and_loaded(studio):
     c.upload("Upload scan", "blob.xyz", text)
     c.wait(lambda: "blob.xyz" in c.texts() and re.search(r"\d+ superpoints", c.texts()), 60, "the uploaded scan")
     assert (studio.project.scans_dir / "blob.xyz").exists() and len(c.points()) == 500
+    c.wait(lambda: c.value("Scan") == "blob.xyz (new)", 5, "the uploaded scan selected in the list")
+    c.click_button("Load scan")  # Load now loads what the list shows: the upload, not the previous scan
+    c.wait(lambda: next(iter(studio.views.values())).key == "blob.xyz" and len(c.points()) == 500, 10, "blob again")
     c.close()
 
 
@@ -385,3 +398,100 @@ def test_fit_view_button_key_and_show_all_reframe(studio):
     c.click_button("Show all")
     c.wait(lambda: len(c.points()) == POINTS and _inside_free_canvas(view, xyz, 800, 800), 5, "show all refits")
     c.close()
+
+
+def test_typed_parts_apply_on_enter(studio):
+    c = connect(studio)
+    s = session_of(studio, c)
+    c.set_value("Parts", "seat, back, leg, arm, wheel")
+    c.wait(lambda: "Press Enter" in c.texts(), 5, "the pending hint")
+    c.submit("Parts")  # Enter, no Set parts
+    c.wait(lambda: s.parts == ("seat", "back", "leg", "arm", "wheel"), 10, "the typed parts")
+    c.wait(lambda: "Press Enter" not in c.texts() and part_buttons(c)[0] == "1 seat", 5, "applied")
+    c.close()
+
+
+def test_active_part_button_is_highlighted(studio):
+    from pipeline import palette
+
+    c = connect(studio)
+    c.click_button("4 seat")
+    c.wait(lambda: next(iter(studio.views.values())).active_part == 3, 5, "active part")
+
+    def highlighted():
+        return [label for label in part_buttons(c) if c.props(label)["color"] != "gray"]
+
+    c.wait(lambda: highlighted() == ["4 seat"], 5, "only the active button highlighted")
+    assert tuple(c.props("4 seat")["color"]) == tuple(int(v) for v in palette.part_color(3))
+    assert c.props("4 seat")["_icon_html"] and not c.props("1 arm")["_icon_html"]
+    c.trigger_command("Active part 2")
+    c.wait(lambda: highlighted() == ["2 back"], 5, "the hotkey's part highlighted")
+    c.close()
+
+
+def test_switching_scans_clears_the_previous_scans_lines(studio, tmp_path):
+    c = connect(studio)
+    c.click_button("Propose")
+    c.wait(lambda: "Proposed" in c.texts(), 120, "the proposal")
+    scan = session_of(studio, c).scan
+    np.save(tmp_path / "pred.npy", scan.sem)
+    c.set_value("Prediction file", str(tmp_path / "pred.npy"))
+    c.click_button("Review against ground truth")
+    c.wait(lambda: "| leg |" in c.texts(), 10, "the IoU table")
+    kettle = next(o for o in c.props("Scan")["options"] if o.startswith("Kettle_0"))
+    c.set_value("Scan", kettle)
+    c.click_button("Load scan")
+    c.wait(lambda: "Kettle_0.npz" in c.texts() and re.search(r"\d+ superpoints", c.texts()), 60, "the kettle")
+    assert "Proposed" not in c.texts() and "| leg |" not in c.texts()
+    assert c.props("Jump to worst part")["disabled"]
+    c.close()
+
+
+def test_reload_opens_the_scan_the_tab_was_on(studio):
+    c = connect(studio)
+    kettle = next(o for o in c.props("Scan")["options"] if o.startswith("Kettle_0"))
+    c.set_value("Scan", kettle)
+    c.click_button("Load scan")
+    c.wait(lambda: "Kettle_0.npz" in c.texts() and re.search(r"\d+ superpoints", c.texts()), 60, "the kettle")
+    storage = c.storage
+    c.close()
+    again = ViserClient(studio.port, storage=storage)  # the same browser, reloaded
+    again.camera((1.2, 0.8, 1.7), (0, 0, 0))  # viser connects a tab once it reports its camera
+    ready(again)
+    assert again.value("Scan").startswith("Kettle_0.npz") and "Kettle_0.npz" in again.texts()
+    other = connect(studio)  # another browser starts at the first scan
+    assert other.value("Scan").startswith("Chair_0.npz")
+    again.close()
+    other.close()
+
+
+def test_a_scan_edited_after_its_push_is_no_longer_pushed(studio):
+    c = connect(studio)
+    c.click_button("Push to store")
+    c.wait(lambda: c.value("Scan") == "Chair_0.npz (pushed)", 20, "pushed")
+    point, origin, direction = front_point(c, studio)
+    c.click_scene(origin, direction, modifier="cmd/ctrl")
+    c.wait(lambda: c.value("Scan") == "Chair_0.npz (edited)", 10, "edited after the push")
+    c.click_button("Push to store")
+    c.wait(lambda: c.value("Scan") == "Chair_0.npz (pushed)", 20, "pushed again")
+    c.close()
+
+
+def test_pushed_status_survives_a_restart(demo_template, tmp_path):
+    folder = tmp_path / "project"
+    shutil.copytree(demo_template, folder)
+    app = Studio(folder, port=0, detector="simulated", start_worker=False).start()
+    c = connect(app)
+    s = session_of(app, c)
+    s.erase([s.superpoint_at(0)])  # edited, autosaved
+    c.click_button("Push to store")
+    c.wait(lambda: c.value("Scan") == "Chair_0.npz (pushed)", 20, "pushed")
+    c.close()
+    app.stop()
+    again = Studio(folder, port=0, detector="simulated", start_worker=False).start()
+    try:
+        c = connect(again)
+        assert c.value("Scan") == "Chair_0.npz (pushed)"
+        c.close()
+    finally:
+        again.stop()

@@ -94,6 +94,12 @@ def build(controller, view) -> None:
         if g["tool"].value != view.tool:
             g["tool"].value = view.tool
 
+    def new_scan(view) -> None:
+        """Lines about the previous scan go: its proposal, its re-cut."""
+        g["stage"].content = ""
+        g["progress"].visible = False
+
+    view.on("scan", new_scan)
     view.on("session", parts)
     view.on("parts", parts)
     view.on("labels", history)

@@ -1,77 +1,117 @@
-"""Parts panel: category, part names, the active part (buttons + hotkeys 1-9), the legend."""
+"""Parts panel: category, part names (applied on Enter or Set parts), one button per part (the
+active one filled in its part color, with a check), hotkeys 1-9, and the legend."""
 
 from __future__ import annotations
+
+import viser
 
 from app.panels import bind, escape
 from pipeline import palette
 
+INACTIVE = "gray"
+
+
+def _parse(text: str) -> tuple[str, ...]:
+    return tuple(p.strip() for p in text.replace(";", ",").split(",") if p.strip())
+
 
 def build(controller, view) -> None:
     gui, g = view.client.gui, view.gui
-    with gui.add_folder("Parts"):
+    g["parts_folder"] = gui.add_folder("Parts")
+    with g["parts_folder"]:
         g["category"] = gui.add_dropdown("Category", ("",) + controller.categories(), initial_value="")
-        g["parts"] = gui.add_text("Parts", "", hint="comma separated, e.g. arm, back, seat, leg, wheel")
+        with gui.add_form(None) as form:  # Enter in the text applies the names
+            g["parts"] = gui.add_text("Parts", "", hint="comma separated, e.g. arm, back, seat, leg, wheel; Enter applies")
+        g["parts_form"] = form
         g["set_parts"] = gui.add_button("Set parts")
-        g["active"] = gui.add_button_group("Active part", ("(none)",))
+        g["parts_pending"] = gui.add_markdown("")
         g["legend"] = gui.add_html("")
         g["new_instance"] = gui.add_button("New instance", hint="the next click starts a new instance of the active part")
+    g["part_buttons"] = []
 
     def category_chosen() -> None:
         view.category = g["category"].value
         parts = controller.suggested_parts(view.category)
         if parts:
             g["parts"].value = ", ".join(parts)
+        typed()
         view.emit("store")
 
-    def part_clicked() -> None:
-        label = g["active"].value
-        if label and label[0].isdigit():
-            controller.choose_part(view, int(label.split(" ", 1)[0]) - 1)
+    def apply_parts() -> None:
+        controller.set_parts(view, g["parts"].value, g["category"].value)
+
+    def typed() -> None:
+        """Say so while the typed names differ from the session's (they apply on Enter)."""
+        current = view.session.parts if view.session else ()
+        pending = _parse(g["parts"].value) != tuple(current)
+        g["parts_pending"].content = "_Press Enter or **Set parts** to use these names._" if pending else ""
 
     g["category"].on_update(bind(view, category_chosen))
-    g["set_parts"].on_click(bind(view, lambda: controller.set_parts(view, g["parts"].value, g["category"].value)))
-    g["active"].on_click(bind(view, part_clicked))
+    form.on_submit(bind(view, apply_parts))
+    g["parts"].on_update(bind(view, typed))
+    g["set_parts"].on_click(bind(view, apply_parts))
     g["new_instance"].on_click(bind(view, lambda: controller.new_instance(view)))
     for i in range(1, 10):
         cmd = gui.add_command(f"Active part {i}", hotkey=str(i))
         cmd.on_trigger(bind(view, lambda i=i: controller.choose_part(view, i - 1)))
 
+    def buttons(parts: tuple[str, ...]) -> None:
+        """One button per part, between Set parts and the legend (rebuilt when the names change)."""
+        names = [f"{i + 1} {p}" for i, p in enumerate(parts)]
+        if [b.label for b in g["part_buttons"]] == names:
+            return
+        for b in g["part_buttons"]:
+            b.remove()
+        lo, hi = g["parts_pending"].order, g["legend"].order
+        g["part_buttons"] = []
+        with g["parts_folder"]:
+            for i, name in enumerate(names):
+                b = gui.add_button(name, color=INACTIVE, order=lo + (hi - lo) * (i + 1) / (len(names) + 1))
+                b.on_click(bind(view, lambda i=i: controller.choose_part(view, i)))
+                g["part_buttons"].append(b)
+
     def rebuild(view) -> None:
         """The part list changed (new session or new names): buttons, text, category, legend."""
-        parts = view.session.parts if view.session else ()
-        names = tuple(f"{i + 1} {p}" for i, p in enumerate(parts)) or ("(none)",)
-        if tuple(g["active"].options) != names:
-            g["active"].options = names
-        if parts and g["parts"].value != ", ".join(parts):
+        parts = tuple(view.session.parts) if view.session else ()
+        buttons(parts)
+        if parts and _parse(g["parts"].value) != parts:
             g["parts"].value = ", ".join(parts)
         if view.category and g["category"].value != view.category and view.category in g["category"].options:
             g["category"].value = view.category
+        typed()
         active(view)
 
     def active(view) -> None:
-        parts = view.session.parts if view.session else ()
-        if parts:
-            g["active"].value = f"{view.active_part + 1} {parts[view.active_part]}"
+        for i, b in enumerate(g["part_buttons"]):
+            on = i == view.active_part
+            color = tuple(int(c) for c in palette.part_color(i)) if on else INACTIVE
+            if b.color != color:
+                b.color = color
+            icon = viser.Icon.CHECK if on else None
+            if b.icon != icon:
+                b.icon = icon
         legend(view)
 
     def legend(view) -> None:
         session = view.session
         if session is None:
+            g["legend"].content = ""
             return
         counts: dict[int, int] = {}
         for part in session.instances().values():
             counts[part] = counts.get(part, 0) + 1
-        rows = []
+        rows = []  # one wrapped line: a swatch, name and instance count per part (the color key)
         for i, name in enumerate(session.parts):
             color = palette.hex_color(palette.part_color(i))
             weight = "700" if i == view.active_part else "400"
             rows.append(
-                f'<div style="display:flex;align-items:center;gap:6px;font-size:13px;font-weight:{weight};margin:2px 0">'
-                f'<span style="width:14px;height:14px;border-radius:3px;background:{color};display:inline-block"></span>'
-                f"{i + 1}. {escape(name)} <span style='color:#777'>({counts.get(i, 0)} inst.)</span></div>"
+                f'<span style="white-space:nowrap;font-weight:{weight};margin-right:10px">'
+                f'<span style="width:11px;height:11px;border-radius:2px;background:{color};display:inline-block;'
+                f'vertical-align:-1px;margin-right:3px"></span>{escape(name)}&nbsp;<span style="color:#777">{counts.get(i, 0)}</span></span>'
             )
         nxt = "new instance" if view.active_instance is None else f"instance {view.active_instance}"
-        rows.append(f"<div style='font-size:12px;color:#555;margin-top:4px'>Tool: {view.tool}; next click: {nxt}</div>")
+        rows = [f"<div style='font-size:12px;line-height:1.6'>Instances: {''.join(rows)}</div>"]
+        rows.append(f"<div style='font-size:12px;color:#555;margin-top:2px'>Tool: {view.tool}; next click: {nxt}</div>")
         g["legend"].content = "".join(rows)
 
     view.on("session", rebuild)

@@ -37,5 +37,13 @@ def build(controller, view) -> None:
     def status(view) -> None:
         g["status"].content = view.status
 
+    def edited(view) -> None:
+        """The first edit of a new or pushed scan changes what the list says about it."""
+        if g["scan"].value.endswith(("(new)", "(pushed)")) and key_of(g["scan"].value) == view.key:
+            if not g["scan"].value.endswith(f"({controller.scan_status(view.key)})"):
+                refresh_list(view)
+
     view.on("scans", refresh_list)
+    view.on("scan", refresh_list)  # the dropdown names the scan on screen (also after an upload)
+    view.on("labels", edited)
     view.on("status", status)
