@@ -55,6 +55,8 @@ class ViserClient:
         self.gui: dict[str, dict] = {}  # uuid -> {"type", "props", "value"}
         self.scene: dict[str, dict] = {}  # name -> props
         self.notifications: list[dict] = []
+        self.downloads: dict[str, bytes] = {}  # file name -> content, once every part arrived
+        self._transfers: dict[str, tuple[str, int, dict[int, bytes]]] = {}
         self.commands: dict[str, dict] = {}  # uuid -> props
         self.messages = 0
         self.error: Exception | None = None
@@ -102,6 +104,14 @@ class ViserClient:
             self.notifications.append(dict(m["props"]))
         elif kind == "RegisterCommandMessage":
             self.commands[m["uuid"]] = dict(m["props"])
+        elif kind == "FileTransferStartDownload":
+            self._transfers[m["transfer_uuid"]] = (m["filename"], m["part_count"], {})
+        elif kind == "FileTransferPart" and m["transfer_uuid"] in self._transfers:
+            name, count, parts = self._transfers[m["transfer_uuid"]]
+            parts[m["part_index"]] = bytes(m["content"])
+            if len(parts) == count:
+                self.downloads[name] = b"".join(parts[i] for i in range(count))
+                del self._transfers[m["transfer_uuid"]]
         elif kind == "LocalStorageSetItemMessage":
             self.storage[m["key"]] = m["value"]
         elif kind == "LocalStorageRemoveItemMessage":

@@ -239,6 +239,7 @@ def test_propose_push_and_export(studio):
     c.wait(lambda: "Wrote" in c.texts(), 60, "the export")
     out = studio.project.folder / "exports"
     names = {p.name for p in out.iterdir()}
+    assert f"Wrote {len(names)} files" in c.texts()  # every file, the view images too
     assert {"Chair_0_label.npy", "Chair_0.ply", "Chair_0_labels.json", "Chair_0_boxes.json"} <= names
     label = np.load(out / "Chair_0_label.npy", allow_pickle=True).item()
     assert (label["semantic_seg"] == s.segmentation().sem).all()
@@ -495,3 +496,28 @@ def test_pushed_status_survives_a_restart(demo_template, tmp_path):
         c.close()
     finally:
         again.stop()
+
+
+def test_download_sends_the_scans_labels_to_the_browser(studio):
+    import io
+    import zipfile
+
+    from pipeline.formats import read_label_npy
+
+    c = connect(studio)
+    s = session_of(studio, c)
+    s.erase([s.superpoint_at(0)])  # the working labels, not the file's
+    c.click_button("Download this scan")
+    c.wait(lambda: "Chair_0_label.npy" in c.downloads, 20, "the label.npy download")
+    path = studio.project.folder / "got_label.npy"
+    path.write_bytes(c.downloads["Chair_0_label.npy"])
+    assert (read_label_npy(path)["semantic_seg"] == s.segmentation().sem).all()
+    c.wait(lambda: "Sent **Chair_0_label.npy**" in c.texts(), 5, "the message")
+    c.set_value("Format", "ply")
+    c.click_button("Download whole project (zip)")
+    name = "project_ply.zip"
+    c.wait(lambda: name in c.downloads, 60, "the project zip")
+    names = zipfile.ZipFile(io.BytesIO(c.downloads[name])).namelist()
+    assert sorted(names) == sorted(f"{k.rsplit('.', 1)[0]}.ply" for k in studio.scan_keys())
+    c.wait(lambda: f"({len(names)} files inside)" in c.texts(), 5, "the count")
+    c.close()
