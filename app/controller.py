@@ -16,7 +16,7 @@ module, never the reverse. Events, each called with the ClientView:
     frame    aim the camera at view.focus (None = the whole scan)
     status   view.status changed          store   the store changed (push, polling)
     scans    the project's scan list changed (upload, push)
-    review   view.review_rows changed
+    review   a review started or ended (view.review, view.review_rows)
 """
 
 from __future__ import annotations
@@ -34,18 +34,18 @@ import numpy as np
 from app.editing import EditSession, SessionRegistry
 from app.picking import point_spacing
 from app.state import ClientView, ScanInfo
+from app.reviewing import ReviewActions
 from app.tools import ToolActions
 from pipeline.errors import PartslipError, ScanError
-from pipeline.formats import load_scan, read_label_npy
+from pipeline.formats import load_scan
 from pipeline.project import Project
-from pipeline.scan import Scan
 
 log = logging.getLogger("partslip.app")
 UPLOAD_LIMIT_BYTES = 200 * 1024 * 1024
 DEFAULT_REG = 0.05
 
 
-class Controller(ToolActions):
+class Controller(ToolActions, ReviewActions):
     """Sessions, scans, store, detector and the actions over one project folder."""
 
     def __init__(self, project_dir: str | Path, detector: str | None = None, upload_limit: int = UPLOAD_LIMIT_BYTES) -> None:
@@ -180,6 +180,7 @@ class Controller(ToolActions):
         info = self.info(key)
         with view.lock:
             view.key, view.info, view.session, view.review, view.review_rows = key, info, None, None, []
+            view.review_saved = view.camera_saved = None
             view.cache = None  # colors of the previous scan: its version number may equal this one's
             view.shown, view.focus = np.arange(info.scan.n), None
             view.active_instance, view.pending = None, []
@@ -307,59 +308,6 @@ class Controller(ToolActions):
                     z.write(f, f.name)
             name = zip_name or f"{Path(keys[0]).stem}_{fmt.replace('.', '_')}.zip"
             return name, buffer.getvalue(), len(files)
-
-    def review(self, view: ClientView, prediction: Path) -> list[tuple[str, float]]:
-        """Compare a prediction file with the loaded scan's ground truth; color errors; per-part IoU."""
-        info = view.info
-        if info is None or not info.scan.labeled:
-            raise ScanError("review needs a loaded scan with ground-truth labels")
-        pred_sem = read_prediction(prediction, info.scan.n)
-        rows = compare(info.scan, pred_sem)
-        view.review, view.review_rows, view.mode = pred_sem != info.scan.sem, rows, "review"
-        view.emit("colors")
-        view.emit("review")
-        return rows
-
-    def jump_worst(self, view: ClientView) -> None:
-        """Isolate the worst part's ground-truth points and aim the camera at them."""
-        scan = view.info.scan if view.info else None
-        if not view.review_rows or scan is None:
-            return
-        idx = np.flatnonzero(scan.sem == scan.parts.index(view.review_rows[0][0]))
-        self.show(view, idx)
-        view.focus = idx
-        view.emit("frame")
-
-
-def compare(scan: Scan, pred_sem: np.ndarray) -> list[tuple[str, float]]:
-    """Per-part IoU (0-1) of predicted part labels against the scan's own, worst first."""
-    gt, rows = scan.sem, []
-    for j, name in enumerate(scan.parts):
-        inter = int(((pred_sem == j) & (gt == j)).sum())
-        union = int(((pred_sem == j) | (gt == j)).sum())
-        if union:
-            rows.append((name, inter / union))
-    return sorted(rows, key=lambda r: r[1])
-
-
-def read_prediction(path: Path, n: int) -> np.ndarray:
-    """Per-point part labels from label.npy (dict with semantic_seg), .npz (sem) or a plain .npy.
-    Nothing is unpickled but numpy arrays and plain containers (pipeline.formats.read_label_npy)."""
-    path = Path(path)
-    if not path.is_file():
-        raise ScanError(f"{path}: no such prediction file; give the path of a label.npy or .npz")
-    if path.suffix == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                sem = z["sem"] if "sem" in z else z["semantic_seg"]
-        except (OSError, ValueError, KeyError) as exc:
-            raise ScanError(f"{path}: cannot read per-point labels ({exc}); give label.npy or an .npz with 'sem'") from None
-    else:
-        sem = read_label_npy(path)["semantic_seg"]
-    sem = np.asarray(sem).astype(np.int32).ravel()
-    if sem.shape != (n,):
-        raise ScanError(f"{path}: {sem.shape[0]} labels for a scan of {n} points; is it the prediction of this scan?")
-    return sem
 
 
 def _timestamp(iso: str) -> float:

@@ -117,6 +117,7 @@ class Studio:
         view.on("shown", self.reshow)
         view.on("edit", self._edited)
         view.on("frame", self._frame)
+        view.on("review", self._review_camera)
         client.camera.on_update(lambda camera: guard(view, self._camera_reported, view))
         view.on("scan", self._remember)
         build_all(self.controller, view)
@@ -184,6 +185,22 @@ class Studio:
         untouched = np.allclose(view.client.camera.position, position, atol=1e-4)
         if not canvas.reported or (resized and untouched):
             self._frame_camera(view)
+
+    def _review_camera(self, view: ClientView) -> None:
+        """Keep the camera from before a review; put it back when the review ends."""
+        cam = view.client.camera
+        if view.review is not None and view.camera_saved is None:
+            try:
+                view.camera_saved = (cam.position.copy(), cam.look_at.copy(), cam.up_direction.copy())
+            except AssertionError:  # no camera reported yet: nothing to go back to
+                view.camera_saved = None
+        elif view.review is None and view.camera_saved is not None:
+            position, look_at, up = view.camera_saved
+            view.camera_saved = None
+            cam.look_at = tuple(look_at)
+            cam.position = tuple(position)  # viser moves look_at along with the position...
+            cam.look_at = tuple(look_at)  # ...so aim again
+            cam.up_direction = tuple(up)
 
     def recolor(self, view: ClientView) -> None:
         with view.lock:

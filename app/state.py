@@ -52,13 +52,16 @@ class ClientView:
     shown: np.ndarray | None = None  # indices of points on screen (hide / isolate)
     focus: np.ndarray | None = None  # points the camera should frame (None: the whole scan)
     review: np.ndarray | None = None  # (N,) bool wrong points when reviewing a prediction
-    review_rows: list[tuple[str, float]] = field(default_factory=list)  # (part, IoU 0-1), worst first
+    review_rows: list[tuple[str, float]] = field(default_factory=list)  # (part, IoU 0-100), worst first
+    review_of: str = ""  # what is being reviewed (a project file, an upload, the edited labels)
+    review_saved: tuple | None = None  # (color mode, shown points) from before the review
+    camera_saved: tuple | None = None  # (position, look_at, up) from before the review (the viewer's)
     status: str = "No scan loaded."
     fitted: tuple | None = None  # (camera position, app.camera.Canvas) of the last fit
     cloud: object | None = None
     cache: tuple[str, int, np.ndarray] | None = None  # (color mode, session version, (N, 3) colors)
-    gui: dict = field(default_factory=dict)  # the panels' handles, by name
-    listeners: dict[str, list[Callable]] = field(default_factory=dict)
+    gui: dict = field(default_factory=dict, repr=False)  # the panels' handles, by name
+    listeners: dict[str, list[Callable]] = field(default_factory=dict, repr=False)
     lock: threading.RLock = field(default_factory=threading.RLock)  # drawing state (cloud, cache, shown)
     actions: threading.Lock = field(default_factory=threading.Lock)  # one scene gesture at a time, in order
 

@@ -110,6 +110,11 @@ class ToolActions:
         view.emit("active")
 
     def set_mode(self, view: ClientView, mode: str) -> None:
+        """Another coloring; during a review, choosing one leaves the review into it."""
+        if view.review is not None and view.review_saved is not None:
+            view.review_saved = (mode, view.review_saved[1])
+            self.leave_review(view)
+            return
         view.mode = mode
         view.emit("colors")
 

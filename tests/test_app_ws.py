@@ -288,21 +288,57 @@ def test_two_tabs_share_one_session(studio):
     b.close()
 
 
-def test_review_colors_errors_and_lists_ious(studio, tmp_path):
+def test_review_colors_errors_and_lists_ious(studio):
     c = connect(studio)
+    view = next(iter(studio.views.values()))
     scan = session_of(studio, c).scan
     pred = scan.sem.copy()
     legs = pred == scan.parts.index("leg")
     pred[legs] = scan.parts.index("seat")
-    np.save(tmp_path / "pred.npy", pred)
-    c.set_value("Prediction file", str(tmp_path / "pred.npy"))
+    (studio.project.folder / "predictions").mkdir()
+    np.save(studio.project.folder / "predictions" / "pred.npy", pred)
+    c.wait(lambda: "predictions/pred.npy" in c.props("Prediction")["options"], 10, "the prediction listed")
+    before_colors, before_camera = c.colors(), view.client.camera.position.copy()
+    c.set_value("Prediction", "predictions/pred.npy")
     c.click_button("Review against ground truth")
-    c.wait(lambda: "| leg | 0.000 |" in c.texts(), 10, "the IoU table")
+    c.wait(lambda: "| leg | 0.0 |" in c.texts(), 10, "the IoU table")
     colors = c.colors()
     assert len(np.unique(colors[legs], axis=0)) == 1 and not np.array_equal(colors[legs][0], colors[~legs][0])
     c.click_button("Jump to worst part")
     c.wait(lambda: len(c.points()) == legs.sum(), 10, "the worst part isolated")
+    c.wait(lambda: not np.allclose(view.client.camera.position, before_camera), 5, "the camera on the worst part")
+    c.click_button("Leave review")
+    c.wait(lambda: len(c.points()) == POINTS and np.array_equal(c.colors(), before_colors), 10, "the coloring back")
+    assert np.allclose(view.client.camera.position, before_camera)
+    c.wait(lambda: "| leg |" not in c.texts() and c.props("Leave review")["disabled"], 5, "the review panel cleared")
     c.close()
+
+
+def test_review_of_the_labels_being_edited_and_of_an_upload(studio):
+    c = connect(studio)
+    s = session_of(studio, c)
+    scan = s.scan
+    seat = scan.parts.index("seat")
+    s.erase(np.unique(s.superpoints.labels[scan.sem == seat]))  # the seat's labels gone from the edit
+    c.set_value("Prediction", "(labels being edited)")
+    c.click_button("Review against ground truth")
+    c.wait(lambda: "| seat | 0.0 |" in c.texts() and "the labels being edited" in c.texts(), 10, "the edited labels' review")
+    c.set_value("Color by", "instance")  # a coloring leaves the review
+    c.wait(lambda: "| seat |" not in c.texts(), 5, "left by the color choice")
+    c.upload("Upload a prediction", "mine.npy", _npy_bytes(scan.sem))
+    c.wait(lambda: "| seat | 100.0 |" in c.texts() and "upload mine.npy" in c.texts(), 10, "the upload's review")
+    c.upload("Upload a prediction", "short.npy", _npy_bytes(scan.sem[:10]))
+    c.wait(lambda: any(n.get("body", "").startswith("upload short.npy: 10 labels") for n in c.notifications), 10, "the error")
+    assert not any(tempfile.gettempdir() in n.get("body", "") for n in c.notifications)
+    c.close()
+
+
+def _npy_bytes(array) -> bytes:
+    import io
+
+    buffer = io.BytesIO()
+    np.save(buffer, array)
+    return buffer.getvalue()
 
 
 def test_edits_survive_a_server_restart(demo_template, tmp_path):
@@ -345,10 +381,21 @@ def test_review_of_a_pickled_object_file_runs_nothing(studio, tmp_path):
     marker = tmp_path / "ran.txt"
     evil = np.empty(1, dtype=object)
     evil[0] = _Evil(marker)
-    np.save(tmp_path / "evil.npy", evil, allow_pickle=True)
-    c.set_value("Prediction file", str(tmp_path / "evil.npy"))
+    buffer = __import__("io").BytesIO()
+    np.save(buffer, evil, allow_pickle=True)
+    proof = np.empty(1, dtype=object)
+    proof[0] = _Evil(tmp_path / "proof.txt")
+    np.save(tmp_path / "proof.npy", proof, allow_pickle=True)
+    np.load(tmp_path / "proof.npy", allow_pickle=True)  # what Review did before: it runs the code
+    assert (tmp_path / "proof.txt").exists()
+    c.upload("Upload a prediction", "evil.npy", buffer.getvalue())
+    c.wait(lambda: any(n.get("title") == "Cannot do that" and "upload evil.npy" in n.get("body", "") for n in c.notifications), 10, "error")
+    (studio.project.folder / "predictions").mkdir()
+    (studio.project.folder / "predictions" / "evil.npy").write_bytes(buffer.getvalue())
+    c.wait(lambda: "predictions/evil.npy" in c.props("Prediction")["options"], 10, "the file listed")
+    c.set_value("Prediction", "predictions/evil.npy")
     c.click_button("Review against ground truth")
-    c.wait(lambda: any(n.get("title") == "Cannot do that" and "evil.npy" in n.get("body", "") for n in c.notifications), 10, "error")
+    c.wait(lambda: any("predictions/evil.npy" in n.get("body", "") for n in c.notifications), 10, "error")
     assert not marker.exists()
     c.close()
 
@@ -430,14 +477,11 @@ def test_active_part_button_is_highlighted(studio):
     c.close()
 
 
-def test_switching_scans_clears_the_previous_scans_lines(studio, tmp_path):
+def test_switching_scans_clears_the_previous_scans_lines(studio):
     c = connect(studio)
     c.click_button("Propose")
     c.wait(lambda: "Proposed" in c.texts(), 120, "the proposal")
-    scan = session_of(studio, c).scan
-    np.save(tmp_path / "pred.npy", scan.sem)
-    c.set_value("Prediction file", str(tmp_path / "pred.npy"))
-    c.click_button("Review against ground truth")
+    c.click_button("Review against ground truth")  # the labels being edited
     c.wait(lambda: "| leg |" in c.texts(), 10, "the IoU table")
     kettle = next(o for o in c.props("Scan")["options"] if o.startswith("Kettle_0"))
     c.set_value("Scan", kettle)

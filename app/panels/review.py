@@ -1,33 +1,53 @@
-"""Review panel: compare a prediction file with the scan's ground truth (errors in red, per-part
-IoU), and jump to the worst part."""
+"""Review panel: pick a prediction from the project (predictions/, exports/), upload one, or
+review the labels being edited, against the scan's own labels: errors in red, per-part IoU,
+jump to the worst part, and Leave review (coloring, points and camera as before)."""
 
 from __future__ import annotations
 
-from pathlib import Path
+import viser
 
 from app.panels import bind, escape
+from app.reviewing import EDITED
 
 
 def build(controller, view) -> None:
     gui, g = view.client.gui, view.gui
     with gui.add_folder("Review", expand_by_default=False):
-        g["prediction"] = gui.add_text("Prediction file", "", hint="label.npy / .npz / .npy of per-point part labels")
+        g["prediction"] = gui.add_dropdown("Prediction", controller.prediction_choices(), initial_value=EDITED,
+                                           hint="a label file under the project's predictions/ or exports/, or the labels being edited")
         g["review"] = gui.add_button("Review against ground truth")
+        g["upload_prediction"] = gui.add_upload_button("Upload a prediction", icon=viser.Icon.UPLOAD,
+                                                       hint="label.npy / .npz / .npy of per-point part labels")
         g["worst"] = gui.add_button("Jump to worst part", disabled=True)
+        g["leave_review"] = gui.add_button("Leave review", disabled=True, icon=viser.Icon.ARROW_BACK_UP)
         g["iou"] = gui.add_markdown("")
 
-    def review() -> None:
-        controller.review(view, Path(g["prediction"].value.strip()).expanduser())
-        if "color" in g:
-            g["color"].value = "part"
+    def choices(view) -> None:
+        options = controller.prediction_choices()
+        if tuple(g["prediction"].options) != options:
+            value = g["prediction"].value
+            g["prediction"].options = options
+            g["prediction"].value = value if value in options else EDITED
 
     def table(view) -> None:
         rows = view.review_rows
-        lines = ["| part | IoU |", "|---|---|"] + [f"| {escape(n)} | {iou:.3f} |" for n, iou in rows]
-        g["iou"].content = "\n".join(lines) if rows else ""
-        g["worst"].disabled = not rows
+        if view.review is None or not rows:
+            g["iou"].content = ""
+        else:
+            miou = sum(iou for _, iou in rows) / len(rows)
+            lines = [f"Reviewing **{escape(view.review_of)}**: mIoU {miou:.1f}", "", "| part | IoU |", "|---|---|"]
+            g["iou"].content = "\n".join(lines + [f"| {escape(n)} | {iou:.1f} |" for n, iou in rows])
+        g["worst"].disabled = view.review is None or not rows
+        g["leave_review"].disabled = view.review is None
+        if view.review is None and "color" in g and g["color"].value != view.mode and view.mode in g["color"].options:
+            g["color"].value = view.mode
 
-    g["review"].on_click(bind(view, review))
+    upload = g["upload_prediction"]
+    g["review"].on_click(bind(view, lambda: controller.review(view, g["prediction"].value)))
+    upload.on_upload(bind(view, lambda: controller.review_upload(view, upload.value.name, upload.value.content)))
     g["worst"].on_click(bind(view, lambda: controller.jump_worst(view)))
+    g["leave_review"].on_click(bind(view, lambda: controller.leave_review(view)))
     view.on("review", table)
     view.on("scan", table)
+    view.on("scan", choices)
+    view.on("store", choices)  # the store status loop: new exports appear within seconds
