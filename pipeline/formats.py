@@ -14,7 +14,7 @@ import re
 import zipfile
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -402,8 +402,8 @@ def load_npz(path: Path, point_limit: int = DEFAULT_POINT_LIMIT) -> Scan:
     """The labeled-scan NPZ (xyz, rgb, normal, sem, ins; center/scale when we wrote it) + its .json."""
     if not zipfile.is_zipfile(path):
         raise ScanError(f"{path}: is not an NPZ archive (not a zip file); write it with numpy.savez")
-    with np.load(path, allow_pickle=False) as z:
-        arrays = {k: z[k] for k in ("xyz", "rgb", "normal", "sem", "ins", "center", "scale") if k in z.files}
+    arrays = {k: np.asarray(v) for k, v in read_arrays(path).items()
+              if k in ("xyz", "rgb", "normal", "sem", "ins", "center", "scale")}
     if "xyz" not in arrays:
         raise ScanError(f"{path}: has no 'xyz' array; a labeled-scan NPZ holds xyz, rgb, normal, sem, ins")
     xyz = arrays["xyz"].astype(np.float64)
@@ -420,7 +420,7 @@ def load_npz(path: Path, point_limit: int = DEFAULT_POINT_LIMIT) -> Scan:
 
 
 class _ArrayUnpickler(pickle.Unpickler):
-    """Unpickles numpy arrays and plain containers only: a label.npy from a stranger cannot run code."""
+    """Unpickles numpy arrays and plain containers only: a file from a stranger cannot run code."""
 
     ALLOWED = {
         ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
@@ -432,31 +432,90 @@ class _ArrayUnpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str):
         if (module, name) in self.ALLOWED:
             return super().find_class(module, name)
-        raise pickle.UnpicklingError(f"refusing to load {module}.{name}")
+        raise _Refused(f"{module}.{name}")
 
 
-def read_label_npy(path: Path) -> dict:
-    """A PartNet-Ensembled label.npy: dict with semantic_seg and instance_seg (pickled object
-    array, read with an allow-list unpickler), or a plain integer array of semantic labels."""
-    path = Path(path)
-    if not path.is_file():
-        raise ScanError(f"{path}: no such label file")
-    try:
-        with open(path, "rb") as f:
-            version = np.lib.format.read_magic(f)
-            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-            _, _, dtype = read_header(f)
-            value = _ArrayUnpickler(f).load() if dtype.hasobject else None
-        if value is None:
-            value = {"semantic_seg": np.load(path, allow_pickle=False)}
+class _Refused(Exception):
+    """A pickle names a callable outside the allow-list: the file would run code."""
+
+
+class PickleRefused(ScanError):
+    """A .npy/.npz holds pickled objects beyond numpy arrays and plain containers: never loaded."""
+
+
+def _read_npy_stream(f, size: int, name: str):
+    """One .npy (a file or an NPZ member of `size` bytes): a plain array read without pickle, or
+    an object array through the allow-list unpickler; the 0-d object array of a dict is unwrapped."""
+    version = np.lib.format.read_magic(f)
+    if version not in ((1, 0), (2, 0), (3, 0)):
+        raise ValueError(f"unknown .npy version {version}")
+    read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    shape, fortran, dtype = read_header(f)
+    if dtype.hasobject:
+        try:
+            value = _ArrayUnpickler(f).load()
+        except _Refused as exc:
+            raise PickleRefused(f"{name}: holds pickled Python objects ({exc}) that would run code when loaded; refused. "
+                            "Save plain arrays (np.save / np.savez of numbers) instead") from None
         if isinstance(value, np.ndarray) and value.dtype.hasobject and value.shape == ():
             value = value.item()
+        return value
+    count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+    if count * dtype.itemsize > size:
+        raise ValueError(f"the header declares {count:,} values of {dtype.itemsize} bytes but the file holds {size:,} bytes")
+    data = f.read(count * dtype.itemsize)
+    if len(data) != count * dtype.itemsize:
+        raise ValueError("the array data is cut off")
+    array = np.frombuffer(data, dtype, count).copy()
+    return array.reshape(shape[::-1]).T if fortran else array.reshape(shape)
+
+
+def read_arrays(path: str | Path, keys: Sequence[str] | None = None, display_name: str | None = None) -> dict:
+    """Every array of an .npz, or of an .npy (a pickled dict such as label.npy gives its items,
+    a plain array gives {"arr_0": array}): the one reader of .npy/.npz files in the project.
+
+    Nothing but numpy arrays and plain containers is ever unpickled, so no file runs code. With
+    `keys`, those must be present (only they are read from an NPZ). Every failure is a one-line
+    ScanError naming `display_name` (the user's name of the file) or the path."""
+    path = Path(path)
+    name = display_name or str(path)
+    if not path.is_file():
+        raise ScanError(f"{name}: no such file")
+    try:
+        if zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as z:
+                members = {m.filename[:-4] if m.filename.endswith(".npy") else m.filename: m for m in z.infolist()}
+                wanted = list(members) if keys is None else [k for k in keys if k in members]
+                out = {}
+                for key in wanted:
+                    with z.open(members[key]) as f:
+                        out[key] = _read_npy_stream(f, members[key].file_size, name)
+        else:
+            with open(path, "rb") as f:
+                value = _read_npy_stream(f, path.stat().st_size, name)
+            out = {str(k): v for k, v in value.items()} if isinstance(value, dict) else {"arr_0": value}
     except PartslipError:
         raise
+    except MemoryError:
+        raise ScanError(f"{name}: too large to load in memory") from None
     except Exception as exc:  # noqa: BLE001 - any parser failure on bad bytes is the file's fault
-        raise ScanError(f"{path}: cannot be read as a label.npy ({_one_line(exc)}); it should be np.save of a dict with semantic_seg and instance_seg") from None
-    if not isinstance(value, dict) or "semantic_seg" not in value:
-        raise ScanError(f"{path}: holds no 'semantic_seg' labels; a label.npy is a dict with semantic_seg and instance_seg")
+        raise ScanError(f"{name}: cannot be read as .npy/.npz arrays ({type(exc).__name__}: {_one_line(exc)}); "
+                        "the file is damaged or not written by numpy") from None
+    missing = [k for k in keys or () if k not in out]
+    if missing:
+        raise ScanError(f"{name}: has no {', '.join(repr(k) for k in missing)} (found {', '.join(out) or 'nothing'})")
+    return out
+
+
+def read_label_npy(path: Path, display_name: str | None = None) -> dict:
+    """A PartNet-Ensembled label.npy: dict with semantic_seg and instance_seg (pickled object
+    array, read by `read_arrays`' allow-list unpickler), or a plain integer array of semantic labels."""
+    name = display_name or str(path)
+    value = read_arrays(path, display_name=name)
+    if set(value) == {"arr_0"} and isinstance(value["arr_0"], np.ndarray):
+        value = {"semantic_seg": value["arr_0"]}
+    if "semantic_seg" not in value:
+        raise ScanError(f"{name}: holds no 'semantic_seg' labels; a label.npy is np.save of a dict with semantic_seg and instance_seg")
     return value
 
 
@@ -566,8 +625,21 @@ def _one_line(exc: BaseException, limit: int = 160) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def load_scan(path: str | Path, point_limit: int = DEFAULT_POINT_LIMIT) -> Scan:
-    """Any supported scan file or shape folder as a Scan; bad input raises ScanError (one line)."""
+def load_scan(path: str | Path, point_limit: int = DEFAULT_POINT_LIMIT, display_name: str | None = None) -> Scan:
+    """Any supported scan file or shape folder as a Scan; bad input raises ScanError (one line).
+
+    `display_name` (e.g. the browser's name of an uploaded temporary file) replaces the path in
+    every message, so the user reads the name of their own file; scan.source stays the path."""
+    path = Path(path)
+    try:
+        return _load_scan(path, point_limit)
+    except PartslipError as exc:
+        if display_name is None or str(path) not in str(exc):
+            raise
+        raise type(exc)(str(exc).replace(str(path), display_name)) from None
+
+
+def _load_scan(path: Path, point_limit: int) -> Scan:
     path = Path(path)
     if point_limit < 1:
         raise ScanError(f"{path}: point limit {point_limit} must be at least 1")

@@ -19,7 +19,6 @@ import sqlite3
 import threading
 import time
 import uuid
-import zipfile
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -30,7 +29,8 @@ import sqlite_utils
 
 from pipeline.atomic import atomic_save_npz, atomic_write_bytes
 from pipeline.detectors import prompt_key
-from pipeline.errors import PartslipError, ScanError, StoreError
+from pipeline.errors import ScanError, StoreError
+from pipeline.formats import PickleRefused, read_arrays
 from pipeline.project import Project, check_category, check_parts
 from pipeline.scan import Scan
 
@@ -688,19 +688,22 @@ def _job(r: dict) -> Job:
 
 
 def _read_npz(path: Path, keys: Sequence[str], what: str, hint: str) -> dict[str, np.ndarray]:
-    """All `keys` of an NPZ, or a ScanError naming the file when it is missing, truncated or damaged."""
+    """All `keys` of an NPZ (through the one safe reader), or a ScanError naming the file when it
+    is missing, truncated, damaged or holds pickled objects."""
+    if not path.is_file():
+        raise ScanError(f"{path}: {what} is missing; {hint}")
     try:
-        with np.load(path, allow_pickle=False) as data:
-            missing = [k for k in keys if k not in data.files]
-            if missing:
-                raise ScanError(f"{path}: {what} lacks {', '.join(missing)}; {hint}")
-            return {k: data[k] for k in keys}
-    except FileNotFoundError:
-        raise ScanError(f"{path}: {what} is missing; {hint}") from None
-    except PartslipError:
-        raise
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
-        raise ScanError(f"{path}: {what} is truncated or corrupted ({type(exc).__name__}); {hint}") from None
+        arrays = read_arrays(path)
+    except PickleRefused:
+        raise ScanError(f"{path}: {what} holds pickled Python objects that would run code when loaded; refused; {hint}") from None
+    except ScanError as exc:
+        raise ScanError(f"{path}: {what} is truncated or corrupted ({str(exc).removeprefix(f'{path}: ')}); {hint}") from None
+    missing = [k for k in keys if k not in arrays]
+    if missing:
+        raise ScanError(f"{path}: {what} lacks {', '.join(missing)}; {hint}")
+    if not all(isinstance(arrays[k], np.ndarray) for k in keys):
+        raise ScanError(f"{path}: {what} holds something other than arrays; {hint}")
+    return arrays
 
 
 def _user() -> str:
