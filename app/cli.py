@@ -22,6 +22,7 @@ COMMANDS = {
     "tune": "run prompt tuning for a category in the foreground",
     "worker": "run the background tuning worker of a project",
     "simulate": "a simulated annotator: clicks per shape as the store grows",
+    "review": "per-part IoU / AP50 of a prediction file against a scan's own labels",
 }
 
 

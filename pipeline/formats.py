@@ -12,6 +12,7 @@ import json
 import pickle
 import re
 import zipfile
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Sequence
@@ -631,8 +632,15 @@ def load_scan(path: str | Path, point_limit: int = DEFAULT_POINT_LIMIT, display_
     `display_name` (e.g. the browser's name of an uploaded temporary file) replaces the path in
     every message, so the user reads the name of their own file; scan.source stays the path."""
     path = Path(path)
-    try:
+    with renamed_errors(path, display_name):
         return _load_scan(path, point_limit)
+
+
+@contextmanager
+def renamed_errors(path: str | Path, display_name: str | None):
+    """Messages are built with the path; this puts the user's name of the file in its place."""
+    try:
+        yield
     except PartslipError as exc:
         if display_name is None or str(path) not in str(exc):
             raise
