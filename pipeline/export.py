@@ -1,6 +1,7 @@
 """Labeled scans out: PartNet-Ensembled label.npy, PLY with label colors, label JSON, labeled NPZ.
 
-Points are written in the file's own coordinates (`scan.original_xyz()`), so labels line up with
+Points are written in the file's own coordinates (`scan.original_xyz()`, which undoes the y-up
+turn of pipeline.orientation), so labels line up with
 the user's original scan; every write is atomic. Each format reads back through
 `pipeline.formats` (load_scan, or apply_labels for the label-only files).
 """
@@ -66,10 +67,10 @@ def ply_bytes(scan: Scan, label_colored: bool = True) -> bytes:
     if labeled:
         fields += [("sem", "<i4"), ("ins", "<i4")]
     table = np.empty(scan.n, np.dtype(fields))
-    xyz = scan.original_xyz()
+    xyz, normal = scan.original_xyz(), scan.original_normal()
     for i, axis in enumerate("xyz"):
         table[axis] = xyz[:, i]
-        table[f"n{axis}"] = scan.normal[:, i]
+        table[f"n{axis}"] = normal[:, i]
     shown = label_colors(scan) if labeled and label_colored else scan.rgb
     for i, channel in enumerate(("red", "green", "blue")):
         table[channel] = shown[:, i]
@@ -116,10 +117,13 @@ def export_json(scan: Scan, path: str | Path) -> Path:
 
 
 def export_npz(scan: Scan, path: str | Path) -> list[Path]:
-    """The labeled-scan NPZ (unit-sphere xyz plus center/scale back to the original) + its .json."""
+    """The labeled-scan NPZ (unit-sphere y-up xyz plus center/scale, and the rotation when the file
+    was not y-up, back to the original) + its .json."""
     path = Path(path)
     arrays = {"xyz": scan.xyz, "rgb": scan.rgb, "normal": scan.normal,
               "center": np.asarray(scan.center, np.float64), "scale": np.float64(scan.scale)}
+    if not np.array_equal(scan.rotation, np.eye(3)):
+        arrays["rotation"] = np.asarray(scan.rotation, np.float64)
     if scan.labeled:
         arrays["sem"], arrays["ins"] = _labels(scan)
     meta = {"category": scan.category, "id": path.stem, "parts": list(scan.parts), "points": scan.n,

@@ -20,6 +20,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from pipeline.errors import PartslipError, ScanError
+from pipeline.orientation import check_rotation, reorient, up_rotation
 from pipeline.scan import DEFAULT_POINT_LIMIT, Scan, make_scan
 
 MESH_EXTENSIONS = (".obj", ".glb", ".gltf", ".stl", ".off")
@@ -404,17 +405,23 @@ def load_npz(path: Path, point_limit: int = DEFAULT_POINT_LIMIT) -> Scan:
     if not zipfile.is_zipfile(path):
         raise ScanError(f"{path}: is not an NPZ archive (not a zip file); write it with numpy.savez")
     arrays = {k: np.asarray(v) for k, v in read_arrays(path).items()
-              if k in ("xyz", "rgb", "normal", "sem", "ins", "center", "scale")}
+              if k in ("xyz", "rgb", "normal", "sem", "ins", "center", "scale", "rotation")}
     if "xyz" not in arrays:
         raise ScanError(f"{path}: has no 'xyz' array; a labeled-scan NPZ holds xyz, rgb, normal, sem, ins")
     xyz = arrays["xyz"].astype(np.float64)
+    normal = arrays.get("normal")
+    rotation = check_rotation(arrays["rotation"], f"{path}: its 'rotation'") if "rotation" in arrays else np.eye(3)
+    if "rotation" in arrays:  # back to the file's axes first; the turn is applied again below
+        xyz = xyz @ rotation
+        normal = None if normal is None else normal.astype(np.float64) @ rotation
     if "center" in arrays and "scale" in arrays:
         xyz = xyz * float(arrays["scale"]) + arrays["center"].astype(np.float64).reshape(1, 3)
     meta = _sidecar_meta(path)
-    return make_scan(
-        xyz, arrays.get("rgb"), arrays.get("normal"), arrays.get("sem"), arrays.get("ins"),
+    scan = make_scan(
+        xyz, arrays.get("rgb"), normal, arrays.get("sem"), arrays.get("ins"),
         parts=tuple(meta.get("parts", ())), category=meta.get("category"), source=path, point_limit=point_limit,
     )
+    return reorient(scan, rotation)
 
 
 # --------------------------------------------------------------------------- labels (label.npy, JSON)
@@ -626,14 +633,17 @@ def _one_line(exc: BaseException, limit: int = 160) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def load_scan(path: str | Path, point_limit: int = DEFAULT_POINT_LIMIT, display_name: str | None = None) -> Scan:
-    """Any supported scan file or shape folder as a Scan; bad input raises ScanError (one line).
+def load_scan(path: str | Path, point_limit: int = DEFAULT_POINT_LIMIT, display_name: str | None = None,
+              up: str = "y") -> Scan:
+    """Any supported scan file or shape folder as a Scan, turned so that the file's `up` axis
+    (pipeline.orientation.UP_AXES) becomes +y; bad input raises ScanError (one line).
 
     `display_name` (e.g. the browser's name of an uploaded temporary file) replaces the path in
     every message, so the user reads the name of their own file; scan.source stays the path."""
     path = Path(path)
     with renamed_errors(path, display_name):
-        return _load_scan(path, point_limit)
+        rotation = up_rotation(up)
+        return reorient(_load_scan(path, point_limit), rotation)
 
 
 @contextmanager

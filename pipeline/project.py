@@ -1,7 +1,9 @@
 """A project folder: project.json settings, the scans to label, and where everything else lives.
 
-project.json holds {"name", "detector", "categories": {category: [parts]}}. It is created with
-defaults when absent and rewritten atomically, so the app and the worker can read it at any time.
+project.json holds {"name", "detector", "categories": {category: [parts]}, "up", "rotations"}:
+"up" is the scans' up axis (default "y", see pipeline.orientation) and "rotations" the per-scan
+overrides {scan file name: 3x3 rotation to y-up}. It is created with defaults when absent and
+rewritten atomically, so the app and the worker can read it at any time.
 """
 
 from __future__ import annotations
@@ -11,9 +13,13 @@ import re
 from pathlib import Path
 from typing import Sequence
 
+import numpy as np
+
 from pipeline.atomic import atomic_write_bytes
 from pipeline.detectors import DEFAULT_SPEC
-from pipeline.errors import StoreError
+from pipeline.errors import ScanError, StoreError
+from pipeline.orientation import UP_AXES, check_rotation, reorient, up_rotation
+from pipeline.scan import Scan
 
 SETTINGS_FILE = "project.json"
 SKIPPED_SCAN_SUFFIXES = {".tmp", ".lock"}
@@ -51,6 +57,16 @@ def _validate(settings: object, path: Path) -> dict:
         isinstance(c, str) and isinstance(p, list) and all(isinstance(x, str) for x in p) for c, p in categories.items()
     ):
         raise StoreError(f"{path}: \"categories\" must map category names to lists of part names; {fix}")
+    if settings.get("up", "y") not in UP_AXES:
+        raise StoreError(f"{path}: \"up\" must be one of {', '.join(UP_AXES)}; {fix}")
+    rotations = settings.get("rotations", {})
+    if not isinstance(rotations, dict):
+        raise StoreError(f"{path}: \"rotations\" must map scan file names to 3x3 rotations; {fix}")
+    for name, r in rotations.items():
+        try:
+            check_rotation(r, f"{path}: the rotation of {name!r}")
+        except ScanError as exc:
+            raise StoreError(f"{exc}; {fix}") from None
     return settings
 
 
@@ -141,6 +157,54 @@ class Project:
         _write(self.settings_path, settings)
         self.settings = settings
         return cleaned
+
+    @property
+    def up(self) -> str:
+        """The up axis of the project's scan files ("y" unless set)."""
+        return self.settings.get("up", "y")
+
+    def set_up(self, up: str) -> None:
+        if up not in UP_AXES:
+            raise StoreError(f"{self.settings_path}: up axis {up!r} is not one of {', '.join(UP_AXES)}")
+        self._update(lambda settings: settings.__setitem__("up", up))
+
+    def scan_rotation(self, name: str | Path) -> np.ndarray:
+        """The rotation that turns scan `name` (its file name under scans/) y-up: the scan's own
+        override when one was set, else the project's up axis."""
+        r = self.settings.get("rotations", {}).get(Path(name).name)
+        return up_rotation(self.up) if r is None else np.asarray(r, np.float64)
+
+    def set_scan_rotation(self, name: str | Path, rotation: np.ndarray | None) -> None:
+        """Remember the rotation of one scan (None: back to the project's up axis); atomic."""
+        key = Path(name).name
+        if rotation is not None:
+            try:
+                rotation = np.rint(check_rotation(rotation, f"rotation of {key!r}") * 1e9) / 1e9
+            except ScanError as exc:
+                raise StoreError(str(exc)) from None
+
+        def change(settings: dict) -> None:
+            rotations = dict(settings.get("rotations", {}))
+            if rotation is None:
+                rotations.pop(key, None)
+            else:
+                rotations[key] = rotation.tolist()
+            settings["rotations"] = rotations
+
+        self._update(change)
+
+    def load_scan(self, path: str | Path, **kwargs) -> Scan:
+        """pipeline.formats.load_scan, then the scan's rotation (scan_rotation) applied."""
+        from pipeline.formats import load_scan
+
+        return reorient(load_scan(path, **kwargs), self.scan_rotation(path))
+
+    def _update(self, change) -> None:
+        """Re-read project.json, apply `change` to it, write it atomically (other edits survive)."""
+        settings = _read(self.settings_path) if self.settings_path.exists() else dict(self.settings)
+        change(settings)
+        _write(self.settings_path, settings)
+        self.settings = settings
 
     def set_detector(self, spec: str) -> None:
         if not isinstance(spec, str) or not spec:

@@ -20,7 +20,8 @@ GRAY = np.array([160, 160, 160], dtype=np.uint8)
 
 @dataclass(frozen=True, eq=False)
 class Scan:
-    """Points in the unit sphere; `xyz * scale + center` gives the file's own coordinates."""
+    """Points in the unit sphere, turned y-up; `(xyz @ rotation) * scale + center` gives the
+    file's own coordinates (rotation: pipeline.orientation, identity unless the file was not y-up)."""
 
     xyz: np.ndarray  # (N, 3) float32, unit sphere
     rgb: np.ndarray  # (N, 3) uint8
@@ -33,6 +34,7 @@ class Scan:
     scale: float = 1.0
     source: str = ""
     notices: tuple[str, ...] = ()  # things the user should be told (downsampled, no colors, ...)
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))  # (3, 3) file -> shown (y-up), p' = R p
 
     @property
     def n(self) -> int:
@@ -44,7 +46,11 @@ class Scan:
 
     def original_xyz(self) -> np.ndarray:
         """Points back in the file's own coordinates (float64), for exports."""
-        return self.xyz.astype(np.float64) * self.scale + self.center
+        return (self.xyz.astype(np.float64) @ self.rotation) * self.scale + self.center
+
+    def original_normal(self) -> np.ndarray:
+        """Normals back in the file's own orientation (float32), for exports."""
+        return (self.normal.astype(np.float64) @ self.rotation).astype(np.float32)
 
     def with_labels(self, sem: np.ndarray, ins: np.ndarray, parts: tuple[str, ...] | None = None) -> Scan:
         sem = np.asarray(sem, dtype=np.int32)

@@ -31,6 +31,7 @@ from pipeline.atomic import atomic_save_npz, atomic_write_bytes
 from pipeline.detectors import prompt_key
 from pipeline.errors import ScanError, StoreError
 from pipeline.formats import PickleRefused, read_arrays
+from pipeline.orientation import check_rotation
 from pipeline.project import Project, check_category, check_parts
 from pipeline.scan import Scan
 
@@ -346,6 +347,8 @@ class Store:
             "center": np.asarray(scan.center, np.float64).reshape(3),
             "scale": np.asarray(float(scan.scale), np.float64),
         }
+        if not np.array_equal(scan.rotation, np.eye(3)):  # kept with the labels: exports go back to the file's axes
+            arrays["rotation"] = np.asarray(scan.rotation, np.float64)
         digest = hashlib.sha1()
         for key in sorted(arrays):
             digest.update(arrays[key].tobytes())
@@ -416,6 +419,7 @@ class Store:
             center=points["center"].astype(np.float64),
             scale=float(points["scale"]),
             source=info.source or f"store:{info.id}",
+            rotation=check_rotation(points.get("rotation", np.eye(3)), f"{scan_path}: rotation"),
         )
 
     def remove(self, shape_id: int) -> ShapeInfo:
