@@ -8,9 +8,11 @@ parser exception reaches the user.
 
 from __future__ import annotations
 
+import io
 import json
 import pickle
 import re
+import warnings
 import zipfile
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
@@ -41,6 +43,7 @@ PLY_TYPES = {
     "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
     "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
 }
+PLY_HEADER_LIMIT = 1 << 20  # the header must end within the first MiB
 PLY_ENDIAN = {"binary_little_endian": "<", "binary_big_endian": ">", "ascii": "<"}
 
 
@@ -92,7 +95,7 @@ def parse_ply_header(data: bytes, path: Path) -> PlyHeader:
     """The header of a PLY file, or ScanError saying which line is wrong."""
     if not data.startswith(b"ply"):
         raise ScanError(f"{path}: does not start with 'ply'; it is not a PLY file")
-    match = re.search(rb"end_header[ \t]*\r?\n", data[:1 << 20])
+    match = re.search(rb"end_header[ \t]*\r?\n", data[:PLY_HEADER_LIMIT])
     if match is None:
         raise ScanError(f"{path}: the PLY header has no end_header line; the file is damaged or not a PLY")
     fmt, comments, elements = None, [], []
@@ -122,41 +125,34 @@ def parse_ply_header(data: bytes, path: Path) -> PlyHeader:
     return PlyHeader(fmt, tuple(elements), tuple(comments), match.end())
 
 
-def _skip_binary_element(data: bytes, offset: int, element: PlyElement, endian: str, path: Path) -> int:
-    """Byte offset after `element` (elements with list properties are walked item by item)."""
-    if element.scalar:
-        return offset + element.count * sum(np.dtype(p.dtype).itemsize for p in element.properties)
-    for _ in range(element.count):
-        for p in element.properties:
-            if p.count_dtype is None:
-                offset += np.dtype(p.dtype).itemsize
-                continue
-            size = np.dtype(p.count_dtype).itemsize
-            if offset + size > len(data):
-                raise ScanError(f"{path}: truncated inside element {element.name!r}; the file was cut off, export it again")
-            length = int(np.frombuffer(data, endian + p.count_dtype, 1, offset)[0])
-            offset += size + length * np.dtype(p.dtype).itemsize
-    return offset
+def _scalar_bytes(element: PlyElement) -> int | None:
+    """Bytes of a binary element without list properties (None when it has lists)."""
+    if not element.scalar:
+        return None
+    return element.count * sum(np.dtype(p.dtype).itemsize for p in element.properties)
 
 
-def _read_binary_vertices(data: bytes, header: PlyHeader, path: Path) -> np.ndarray:
-    endian = PLY_ENDIAN[header.format]
-    offset = header.body_offset
+def _read_binary_vertices(path: Path, header: PlyHeader, size: int) -> np.ndarray:
+    """Binary vertices through plyfile (memory-mapped, copy on write). When every element up to
+    the vertices has a fixed size, a short file is reported before plyfile reads it."""
+    from plyfile import PlyData
+
+    end = header.body_offset
     for element in header.elements:
-        if element.name == "vertex":
+        length = _scalar_bytes(element)
+        if length is None:
             break
-        offset = _skip_binary_element(data, offset, element, endian, path)
-    vertex = header.element("vertex")
-    if not vertex.scalar:
-        raise ScanError(f"{path}: the PLY vertex element has list properties; only scalar vertex properties are supported")
-    dtype = np.dtype([(p.name, endian + p.dtype) for p in vertex.properties])
-    need = vertex.count * dtype.itemsize
-    if len(data) - offset < need:
-        raise ScanError(
-            f"{path}: truncated: the header declares {vertex.count:,} vertices ({need:,} bytes) but only "
-            f"{max(len(data) - offset, 0):,} bytes follow; the file was cut off, export it again"
-        )
-    return np.frombuffer(data, dtype, vertex.count, offset)
+        end += length
+        if element.name == "vertex":
+            if size < end:
+                raise ScanError(
+                    f"{path}: truncated: the header declares {element.count:,} vertices ({length:,} bytes) but the file "
+                    f"ends {end - size:,} bytes early; the file was cut off, export it again"
+                )
+            break
+    with open(path, "rb") as f, warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # numpy's notes on odd bytes; the checks after parsing speak to the user
+        return PlyData.read(f, mmap="c")["vertex"].data
 
 
 def _read_ascii_vertices(data: bytes, header: PlyHeader, path: Path) -> np.ndarray:
@@ -170,28 +166,43 @@ def _read_ascii_vertices(data: bytes, header: PlyHeader, path: Path) -> np.ndarr
     rows = lines[first : first + vertex.count]
     if len(rows) < vertex.count:
         raise ScanError(f"{path}: truncated: the header declares {vertex.count:,} vertices but only {len(rows):,} lines follow")
-    if not vertex.scalar:
-        raise ScanError(f"{path}: the PLY vertex element has list properties; only scalar vertex properties are supported")
     width = len(vertex.properties)
-    values = np.array(b" ".join(rows).split(), dtype=np.float64)
-    if values.size != vertex.count * width:
-        raise ScanError(f"{path}: the vertex lines hold {values.size:,} numbers, expected {vertex.count:,} x {width}; some lines are incomplete")
-    values = values.reshape(vertex.count, width)
+    values = _text_table(b"\n".join(rows), vertex.count, width, path)
+    if values.shape != (vertex.count, width):
+        raise ScanError(f"{path}: the vertex lines hold {values.shape[0]:,} rows of {values.shape[1]} numbers, expected "
+                        f"{vertex.count:,} x {width}; some lines are incomplete")
     out = np.empty(vertex.count, np.dtype([(p.name, p.dtype) for p in vertex.properties]))
     for i, p in enumerate(vertex.properties):
         out[p.name] = values[:, i]
     return out
 
 
-def read_ply_vertices(path: Path, data: bytes | None = None) -> tuple[PlyHeader, np.ndarray]:
-    """The header and the vertex element (a structured array, one field per property)."""
-    data = path.read_bytes() if data is None else data
-    header = parse_ply_header(data, path)
+def read_ply_vertices(path: Path, head: bytes | None = None) -> tuple[PlyHeader, np.ndarray]:
+    """The header and the vertex element (a structured array, one field per property).
+
+    Binary files and ascii files with list properties in the vertex element are read by plyfile;
+    ascii files of scalar vertex properties (nearly all ascii point clouds) by our own reader,
+    which is measured 4-5x faster than plyfile's ascii path (`partslip bench load`). `head`: the
+    file's first bytes when the caller has read them already (the header lies in the first MiB)."""
+    head = _ply_head(path) if head is None else head
+    header = parse_ply_header(head, path)
     vertex = header.element("vertex")
     if vertex is None:
         raise ScanError(f"{path}: the PLY has no 'vertex' element, so no points")
-    reader = _read_ascii_vertices if header.format == "ascii" else _read_binary_vertices
-    return header, reader(data, header, path)
+    if header.format == "ascii" and vertex.scalar:
+        return header, _read_ascii_vertices(path.read_bytes(), header, path)
+    if header.format == "ascii":
+        from plyfile import PlyData
+
+        with open(path, "rb") as f, warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # plyfile's loadtxt warns on empty lists
+            return header, PlyData.read(f)["vertex"].data
+    return header, _read_binary_vertices(path, header, path.stat().st_size)
+
+
+def _ply_head(path: Path) -> bytes:
+    with open(path, "rb") as f:
+        return f.read(PLY_HEADER_LIMIT)
 
 
 def _field(v: np.ndarray, *groups: tuple[str, ...]) -> np.ndarray | None:
@@ -231,13 +242,13 @@ INS_NAMES = ("ins", "instance", "instance_seg")
 def load_ply(path: Path, point_limit: int = DEFAULT_POINT_LIMIT) -> Scan:
     """A PLY point cloud (ascii or binary, any scalar types, colors, normals, sem/ins labels);
     a PLY with faces and no per-vertex labels is a mesh and becomes a virtual scan."""
-    data = path.read_bytes()
-    header = parse_ply_header(data, path)
+    head = _ply_head(path)
+    header = parse_ply_header(head, path)
     face = header.element("face")
     vertex = header.element("vertex")
     if face is not None and face.count > 0 and vertex is not None and not any(vertex.has(n) for n in SEM_NAMES):
         return _load_mesh(path, point_limit)
-    header, v = read_ply_vertices(path, data)
+    header, v = read_ply_vertices(path, head)
     xyz = _field(v, ("x", "y", "z"))
     if xyz is None:
         raise ScanError(f"{path}: the PLY vertices have no x, y, z properties (found {', '.join(v.dtype.names or ())})")
@@ -284,8 +295,69 @@ def _pcd_rgb(values: np.ndarray, type_code: str) -> np.ndarray:
     return np.stack([(packed >> 16) & 255, (packed >> 8) & 255, packed & 255], axis=1).astype(np.uint8)
 
 
+def _pcd_ascii_columns(body: bytes, names: list[str], codes: list[str], width: list[int], n: int, path: Path) -> dict[str, np.ndarray]:
+    """Our own ascii reader (numpy's text parser, as fast as pypcd4's, measured by `partslip bench
+    load --readers`), kept because it is more complete: any whitespace between values (pypcd4's
+    np.loadtxt wants single spaces), and PCL's rgb/rgba written as uint32 integers, which pypcd4's
+    float32 column rounds."""
+    total = sum(width)
+    values = _text_table(body, n, total, path)
+    if values.shape[0] < n or values.shape[1] != total:
+        raise ScanError(f"{path}: the PCD body holds {values.shape[0]:,} rows of {values.shape[1]} numbers, expected {n:,} points x {total}; "
+                        "the file is cut off or damaged")
+    starts = np.cumsum([0] + width)
+    columns = {name: values[:, starts[i] : starts[i + 1]] for i, name in enumerate(names)}
+    for i, name in enumerate(names):
+        if name in ("rgb", "rgba"):
+            column = values[:, starts[i]]
+            # PCL writes packed colors as integers; a packed float32 (Open3D) is below 2.4e-38.
+            integer = codes[i] != "f4" or np.abs(column).max(initial=0) >= 1
+            columns[name] = (column.astype(np.uint32).view(np.float32) if integer and codes[i] == "f4" else column.astype(codes[i]))[:, None]
+    return columns
+
+
+def _text_table(body: bytes, rows: int, columns: int, path: Path) -> np.ndarray:
+    """(rows, columns) float64 of whitespace-separated text lines, numpy's C parser."""
+    if rows == 0 or not body.strip():
+        return np.zeros((0, columns))
+    try:
+        return np.loadtxt(io.BytesIO(body), dtype=np.float64, ndmin=2, max_rows=rows, comments=None)
+    except ValueError as exc:
+        raise ScanError(f"{path}: the data lines are not a table of numbers ({_one_line(exc)}); the file is damaged") from None
+
+
+def _pcd_binary_columns(data: bytes, offset: int, head: dict, names: list[str], codes: list[str], width: list[int],
+                        n: int, kind: str, path: Path) -> dict[str, np.ndarray]:
+    """DATA binary and binary_compressed (LZF, field by field) through pypcd4. Sizes are checked
+    against the file first, so a damaged header gives our message instead of a huge allocation."""
+    import pypcd4
+
+    itemsize = sum(np.dtype(c).itemsize * w for c, w in zip(codes, width))
+    body = len(data) - offset
+    if kind == "binary" and body < n * itemsize:
+        raise ScanError(f"{path}: truncated: the header declares {n:,} points ({n * itemsize:,} bytes) but only {body:,} bytes follow")
+    if kind == "binary_compressed":
+        if body < 8:
+            raise ScanError(f"{path}: truncated: the compressed PCD body has no size header; the file was cut off")
+        packed, unpacked = (int(v) for v in np.frombuffer(data, "<u4", 2, offset))
+        if unpacked != n * itemsize or packed > body - 8:
+            raise ScanError(f"{path}: the compressed PCD body declares {packed:,} -> {unpacked:,} bytes for {n:,} points of "
+                            f"{itemsize} bytes in a body of {body:,} bytes; the file is damaged or cut off")
+    # pypcd4 reads the 10 standard header lines only: hand it a normalized header and our body.
+    height = int(head.get("HEIGHT", ["1"])[0])
+    meta = pypcd4.MetaData(fields=tuple(names), size=tuple(np.dtype(c).itemsize for c in codes),
+                           type=tuple(np.dtype(c).kind.upper() for c in codes), count=tuple(width),
+                           points=n, width=n // max(height, 1) if height > 0 and n % height == 0 else n,
+                           height=height if height > 0 and n % height == 0 else 1, data=pypcd4.Encoding(kind))
+    cloud = pypcd4.PointCloud.from_fileobj(io.BytesIO(meta.compose_header().encode("ascii") + data[offset:]))
+    table, fields = cloud.pc_data, cloud.metadata.fields
+    return {name: np.stack([table[fields[i]]] if w == 1 else [table[f"{fields[i]}__{j:04d}"] for j in range(w)], axis=1)
+            for i, (name, w) in enumerate(zip(names, width))}
+
+
 def load_pcd(path: Path, point_limit: int = DEFAULT_POINT_LIMIT) -> Scan:
-    """A PCL .pcd point cloud (DATA ascii or binary): x y z, rgb/rgba (packed), normals, labels."""
+    """A PCL .pcd point cloud (DATA ascii, binary or binary_compressed): x y z, rgb/rgba (packed),
+    normals, labels. The header is ours (one-line messages); binary bodies are pypcd4's."""
     data = path.read_bytes()
     head, offset = _pcd_header(data, path)
     names = head.get("FIELDS", [])
@@ -300,24 +372,12 @@ def load_pcd(path: Path, point_limit: int = DEFAULT_POINT_LIMIT) -> Scan:
     except (KeyError, ValueError, IndexError):
         raise ScanError(f"{path}: the PCD header has an unknown SIZE/TYPE pair or a bad POINTS/WIDTH count") from None
     kind = (head["DATA"] or ["?"])[0].lower()
-    dtype = np.dtype([(f"{name}_{i}", "<" + code, (w,)) for i, (name, code, w) in enumerate(zip(names, codes, width))])
-    if kind == "binary":
-        if len(data) - offset < n * dtype.itemsize:
-            raise ScanError(f"{path}: truncated: the header declares {n:,} points ({n * dtype.itemsize:,} bytes) but only {len(data) - offset:,} bytes follow")
-        table = np.frombuffer(data, dtype, n, offset)
-        columns = {name: table[f"{name}_{i}"] for i, name in enumerate(names)}
-    elif kind == "ascii":
-        values = np.array(data[offset:].split(), dtype=np.float64)
-        total = sum(width)
-        if values.size < n * total:
-            raise ScanError(f"{path}: the PCD body holds {values.size:,} numbers, expected {n:,} points x {total}; the file is cut off")
-        values = values[: n * total].reshape(n, total)
-        starts = np.cumsum([0] + width)
-        columns = {name: values[:, starts[i] : starts[i + 1]] for i, name in enumerate(names)}
-        packed = {name: values[:, starts[i]].astype(codes[i]) for i, name in enumerate(names) if name in ("rgb", "rgba")}
-        columns.update({k: v[:, None] for k, v in packed.items()})
+    if kind == "ascii":
+        columns = _pcd_ascii_columns(data[offset:], names, codes, width, n, path)
+    elif kind in ("binary", "binary_compressed"):
+        columns = _pcd_binary_columns(data, offset, head, names, codes, width, n, kind, path)
     else:
-        raise ScanError(f"{path}: PCD 'DATA {kind}' is not supported; save it as ascii or binary (e.g. pcl_convert_pcd_ascii_binary)")
+        raise ScanError(f"{path}: PCD 'DATA {kind}' is not supported; save it as ascii, binary or binary_compressed")
     col = {name: c[:, 0] for name, c in columns.items()}
     if not all(k in col for k in "xyz"):
         raise ScanError(f"{path}: the PCD has no x, y, z fields (found {', '.join(names)})")

@@ -40,6 +40,25 @@ def _positive(text: str) -> int:
     return value
 
 
+def _progress_bar():
+    """A tqdm bar on stderr over the shapes, fed by evaluate's "[done/total] shape: ..." lines."""
+    import re
+    import sys
+
+    from tqdm import tqdm
+
+    bar = tqdm(desc="eval", unit="shape", file=sys.stderr)
+
+    def progress(line: str) -> None:
+        counted = re.match(r"\[(\d+)/(\d+)\]", line)
+        if counted:
+            bar.total = int(counted[2])
+            bar.update(int(counted[1]) - bar.n)
+        bar.write(line, file=sys.stderr)
+
+    return bar, progress
+
+
 def run(args: argparse.Namespace) -> int:
     from pipeline.atomic import atomic_write_bytes
     from pipeline.detectors import load_detector
@@ -48,7 +67,9 @@ def run(args: argparse.Namespace) -> int:
 
     detector = load_detector(args.detector)
     options = LiftOptions(method=args.lifting, grouping=args.grouping)
-    (report,) = evaluate(args.data, detector, [options], shots=args.shots, seed=args.seed, limit=args.limit)
+    bar, progress = _progress_bar()
+    (report,) = evaluate(args.data, detector, [options], shots=args.shots, seed=args.seed, limit=args.limit, progress=progress)
+    bar.close()
     print(f"shots {args.shots}" + (f" (seed {args.seed})" if args.shots else ""))
     print(format_report(report))
     if args.json:

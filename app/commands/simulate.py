@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import tempfile
 from pathlib import Path
 
@@ -43,7 +44,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", dest="json_path", default=None, help="write the per-shape table as JSON")
 
 
+def _bar_log(bar, prefix: str):
+    """simulate()'s log printed above the tqdm bar; its one line per labeled shape moves the bar."""
+
+    def log(line: str) -> None:
+        bar.write(prefix + line, file=sys.stdout)
+        if " from nothing (" in line:
+            bar.update(1)
+
+    return log
+
+
 def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
     from pipeline.atomic import atomic_write_bytes
     from pipeline.detectors import DEFAULT_SPEC
     from pipeline.errors import ScanError
@@ -62,15 +76,17 @@ def run(args: argparse.Namespace) -> int:
     scenes: dict[str, object] = {}  # each shape's views and superpoints, shared by the orders
     scratch: dict[str, int] = {}  # each shape's from-nothing clicks, the same in every order
     rows = []
+    bar = tqdm(total=len(files) * len(orders), desc="simulate", unit="shape", file=sys.stderr)
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(args.project) if args.project else Path(tmp)
         for k, order in enumerate(orders):
             folder = base / ("simulate" if args.orders == 1 else f"simulate-order{k}")
-            log = print if args.orders == 1 else (lambda line, k=k: print(f"order {k}: {line}"))
+            log = _bar_log(bar, "" if args.orders == 1 else f"order {k}: ")
             picked = [int(i) for i in order]
             shapes = [scans[i] for i in picked]
             for row in simulate(shapes, [ids[i] for i in picked], args.category, spec, folder, log, scenes, scratch):
                 rows.append({**row, "order": k})
+    bar.close()
     result = {
         "category": args.category,
         "detector": spec,

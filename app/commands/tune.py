@@ -1,4 +1,4 @@
-"""Run prompt tuning for one category in the foreground, with a progress bar.
+"""Run prompt tuning for one category in the foreground, with a progress bar (tqdm, on stderr).
 
 It goes through the store's job queue like the background worker (so history and versions stay
 in one place), but claims its own job and runs it in this process.
@@ -16,24 +16,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--category", required=True, help="category to tune (see `partslip store list`)")
 
 
-def progress_bar(stream=None, width: int = 30):
-    """A Progress callback drawing `[#####.....]  45% message` on one line (a line per 10% off a tty).
+def progress_bar(stream=None):
+    """A Progress callback (fraction, message) drawing a tqdm bar on stderr; call .close() at the end.
 
     `stream` defaults to the sys.stderr of the call, not of the import (tests swap it)."""
-    stream = stream or sys.stderr
-    state = {"last": -1}
-    tty = stream.isatty()
+    from tqdm import tqdm
+
+    bar = tqdm(total=100, unit="%", file=stream or sys.stderr, bar_format="{l_bar}{bar:30}| {n:.0f}% {postfix}")
 
     def show(fraction: float, message: str) -> None:
-        percent = int(fraction * 100)
-        if not tty and percent // 10 == state["last"] // 10 and percent != 100:
-            return
-        state["last"] = percent
-        filled = int(fraction * width)
-        line = f"[{'#' * filled}{'.' * (width - filled)}] {percent:3d}% {message}"
-        stream.write(("\r" + line[:100].ljust(100)) if tty else line + "\n")
-        stream.flush()
+        bar.update(max(0.0, min(1.0, fraction)) * 100 - bar.n)
+        bar.set_postfix_str(message[:60])
 
+    show.close = bar.close
+    show.write = lambda line: bar.write(line, file=stream or sys.stderr)  # a log line above the bar
     return show
 
 
@@ -55,9 +51,8 @@ def run(args: argparse.Namespace) -> int:
         if job is None:
             raise StoreError(f"{store.path}: another process started tuning {args.category!r} just now; wait for it")
         bar = progress_bar()
-        result = run_job(store, job, worker, progress=bar, log=lambda line: print(line, file=sys.stderr))
-        if sys.stderr.isatty():
-            sys.stderr.write("\n")
+        result = run_job(store, job, worker, progress=bar, log=bar.write)
+        bar.close()
         if result.state != "done":
             raise StoreError(f"tuning {args.category!r} failed: {result.error}")
         versions = ", ".join(f"v{v}" for v in result.versions)
