@@ -133,7 +133,7 @@ def _scalar_bytes(element: PlyElement) -> int | None:
 
 
 def _read_binary_vertices(path: Path, header: PlyHeader, size: int) -> np.ndarray:
-    """Binary vertices through plyfile (memory-mapped, copy on write). When every element up to
+    """Binary vertices through plyfile (memory-mapped, then copied). When every element up to
     the vertices has a fixed size, a short file is reported before plyfile reads it."""
     from plyfile import PlyData
 
@@ -152,7 +152,9 @@ def _read_binary_vertices(path: Path, header: PlyHeader, size: int) -> np.ndarra
             break
     with open(path, "rb") as f, warnings.catch_warnings():
         warnings.simplefilter("ignore")  # numpy's notes on odd bytes; the checks after parsing speak to the user
-        return PlyData.read(f, mmap="c")["vertex"].data
+        # Copied at once: plyfile's fast path is a memory map, which must not outlive this call
+        # (a file cut short while mapped would kill the process with SIGBUS, not raise).
+        return np.array(PlyData.read(f, mmap="c")["vertex"].data)
 
 
 def _read_ascii_vertices(data: bytes, header: PlyHeader, path: Path) -> np.ndarray:
@@ -321,9 +323,14 @@ def _text_table(body: bytes, rows: int, columns: int, path: Path) -> np.ndarray:
     if rows == 0 or not body.strip():
         return np.zeros((0, columns))
     try:
-        return np.loadtxt(io.BytesIO(body), dtype=np.float64, ndmin=2, max_rows=rows, comments=None)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # numpy's note that blank lines are not counted as rows
+            return np.loadtxt(io.BytesIO(body), dtype=np.float64, ndmin=2, max_rows=rows, comments=None)
     except ValueError as exc:
-        raise ScanError(f"{path}: the data lines are not a table of numbers ({_one_line(exc)}); the file is damaged") from None
+        ragged = re.search(r"changed from (\d+) to (\d+) at row (\d+)", str(exc))
+        what = (f"data line {ragged[3]} holds {ragged[2]} numbers where the lines before hold {ragged[1]}" if ragged
+                else f"the data lines are not a table of numbers ({_one_line(exc)})")
+        raise ScanError(f"{path}: {what}; the file is damaged") from None
 
 
 def _pcd_binary_columns(data: bytes, offset: int, head: dict, names: list[str], codes: list[str], width: list[int],
@@ -701,7 +708,7 @@ def load_scan(path: str | Path, point_limit: int = DEFAULT_POINT_LIMIT, display_
     `display_name` (e.g. the browser's name of an uploaded temporary file) replaces the path in
     every message, so the user reads the name of their own file; scan.source stays the path."""
     path = Path(path)
-    with renamed_errors(path, display_name):
+    with renamed_errors(path, display_name), np.errstate(all="ignore"):  # bad numbers get our message, not numpy's warnings
         rotation = up_rotation(up)
         return reorient(_load_scan(path, point_limit), rotation)
 
