@@ -37,7 +37,6 @@ from app.state import ClientView, ScanInfo
 from app.reviewing import ReviewActions
 from app.tools import ToolActions
 from pipeline.errors import PartslipError, ScanError
-from pipeline.formats import load_scan
 from pipeline.project import Project
 
 log = logging.getLogger("partslip.app")
@@ -116,7 +115,7 @@ class Controller(ToolActions, ReviewActions):
         path = self.project.scans_dir / key
         if not path.exists():
             raise ScanError(f"{path}: no such scan in the project; pick one from the list or upload it")
-        scan = load_scan(path)
+        scan = self.project.load_scan(path)  # turned y-up (the project's up axis or the scan's rotation)
         info = ScanInfo(scan, point_spacing(scan.xyz))
         with self._lock:
             return self._infos.setdefault(key, info)
@@ -219,10 +218,8 @@ class Controller(ToolActions, ReviewActions):
         with tempfile.TemporaryDirectory() as tmp:
             probe = Path(tmp) / name
             probe.write_bytes(content)
-            try:
-                scan = load_scan(probe)  # raises ScanError for unreadable files: nothing is saved
-            except PartslipError as exc:  # name the user's file, not the temporary copy
-                raise type(exc)(str(exc).replace(str(probe), f"upload {name}").replace(tmp, "")) from None
+            # raises ScanError naming the user's file for unreadable files: nothing is saved
+            scan = self.project.load_scan(probe, display_name=f"upload {name}")
         atomic_write_bytes(target, content)
         with self._lock:
             self._infos[name] = ScanInfo(scan, point_spacing(scan.xyz))

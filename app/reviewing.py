@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 
 from app.state import ClientView
-from pipeline.errors import PartslipError, ScanError
-from pipeline.formats import read_label_npy
+from pipeline.errors import ScanError
+from pipeline.review import PREDICTION_SUFFIXES, read_prediction
 from pipeline.scan import Scan
 
 EDITED = "(labels being edited)"
 FOLDERS = ("predictions", "exports")
-SUFFIXES = (".npy", ".npz", ".json", ".ply")
+SUFFIXES = PREDICTION_SUFFIXES  # label.npy, .npy, .npz, label JSON, labeled PLY
 
 
 class ReviewActions:
@@ -39,12 +39,12 @@ class ReviewActions:
         if choice == EDITED:
             if view.session is None:
                 raise ScanError(f"{view.key}: its session is still loading; review again in a moment")
-            sem = view.session.snapshot()[0]
-            return self._start_review(view, scan, sem, "the labels being edited")
+            sem, ins = view.session.snapshot()[:2]
+            return self._start_review(view, scan, sem, ins, "the labels being edited")
         path = (self.project.folder / choice).resolve()
         if not path.is_relative_to(self.project.folder.resolve()) or not path.is_file():
             raise ScanError(f"{choice}: no such file in the project's {' or '.join(FOLDERS)} folder; pick one from the list")
-        return self._start_review(view, scan, read_prediction(path, scan.n, choice), choice)
+        return self._start_review(view, scan, *read_prediction(path, scan, display_name=choice), choice)
 
     def review_upload(self, view: ClientView, name: str, content: bytes) -> list[tuple[str, float]]:
         """Review a prediction file sent by the browser; it is read from a temporary copy that
@@ -56,8 +56,8 @@ class ReviewActions:
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / name
             path.write_bytes(content)
-            sem = read_prediction(path, scan.n, f"upload {name}")
-        return self._start_review(view, scan, sem, f"upload {name}")
+            sem, ins = read_prediction(path, scan, display_name=f"upload {name}")
+        return self._start_review(view, scan, sem, ins, f"upload {name}")
 
     def leave_review(self, view: ClientView) -> None:
         """Back to the coloring, shown points and camera from before the review."""
@@ -87,8 +87,8 @@ class ReviewActions:
             raise ScanError(f"{view.key or 'no scan'}: review needs a loaded scan with its own (ground-truth) labels")
         return info.scan
 
-    def _start_review(self, view: ClientView, scan: Scan, sem: np.ndarray, what: str) -> list[tuple[str, float]]:
-        rows = score(scan, sem)
+    def _start_review(self, view: ClientView, scan: Scan, sem: np.ndarray, ins: np.ndarray | None, what: str) -> list:
+        rows, view.review_miou = score(scan, sem, ins)
         if view.review is None:  # a second review keeps what to go back to
             view.review_saved = (view.mode, view.shown.copy())
         view.review, view.review_rows, view.review_of, view.mode = sem != scan.sem, rows, what, "review"
@@ -97,36 +97,12 @@ class ReviewActions:
         return rows
 
 
-def score(scan: Scan, sem: np.ndarray) -> list[tuple[str, float]]:
-    """Per-part IoU in percent (0-100) of predicted part labels against the scan's own, worst first.
-    (pipeline.review.review gives the same numbers once it lands; this is the one place to swap.)"""
-    gt, rows = scan.sem, []
-    for j, name in enumerate(scan.parts):
-        inter = int(((sem == j) & (gt == j)).sum())
-        union = int(((sem == j) | (gt == j)).sum())
-        if union:
-            rows.append((name, 100.0 * inter / union))
-    return sorted(rows, key=lambda r: r[1])
+def score(scan: Scan, sem: np.ndarray, ins: np.ndarray | None = None) -> tuple[list[tuple[str, float, float | None]], float]:
+    """pipeline.review.review as table rows: (part, IoU, AP50 or None) in percent, worst IoU
+    first, and the mIoU."""
+    from pipeline.review import review
 
-
-def read_prediction(path: Path, n: int, name: str) -> np.ndarray:
-    """Per-point part labels from label.npy (dict with semantic_seg), .npz (sem) or a plain .npy.
-    Nothing is unpickled but numpy arrays and plain containers (pipeline.formats.read_label_npy);
-    messages say `name`, never a temporary path."""
-    try:
-        if path.suffix.lower() == ".npz":
-            try:
-                with np.load(path, allow_pickle=False) as z:
-                    sem = z["sem"] if "sem" in z else z["semantic_seg"]
-            except (OSError, ValueError, KeyError) as exc:
-                raise ScanError(f"{path}: cannot read per-point labels ({exc}); give label.npy or an .npz with 'sem'") from None
-        elif path.suffix.lower() == ".npy":
-            sem = read_label_npy(path)["semantic_seg"]
-        else:
-            raise ScanError(f"{path}: this version reviews label.npy, .npy and .npz files")
-    except PartslipError as exc:
-        raise type(exc)(str(exc).replace(str(path), name)) from None
-    sem = np.asarray(sem).astype(np.int32).ravel()
-    if sem.shape != (n,):
-        raise ScanError(f"{name}: {sem.shape[0]} labels for a scan of {n} points; is it the prediction of this scan?")
-    return sem
+    result = review(scan, sem, ins)
+    ap50 = result.ap50 or {}
+    rows = [(part, iou, ap50.get(part)) for part, iou in result.parts.items()]
+    return sorted(rows, key=lambda r: r[1]), result.miou

@@ -52,7 +52,8 @@ class ClientView:
     shown: np.ndarray | None = None  # indices of points on screen (hide / isolate)
     focus: np.ndarray | None = None  # points the camera should frame (None: the whole scan)
     review: np.ndarray | None = None  # (N,) bool wrong points when reviewing a prediction
-    review_rows: list[tuple[str, float]] = field(default_factory=list)  # (part, IoU 0-100), worst first
+    review_rows: list[tuple[str, float, float | None]] = field(default_factory=list)  # (part, IoU, AP50) 0-100, worst first
+    review_miou: float = 0.0
     review_of: str = ""  # what is being reviewed (a project file, an upload, the edited labels)
     review_saved: tuple | None = None  # (color mode, shown points) from before the review
     camera_saved: tuple | None = None  # (position, look_at, up) from before the review (the viewer's)

@@ -17,7 +17,7 @@ def build(controller, view) -> None:
                                            hint="a label file under the project's predictions/ or exports/, or the labels being edited")
         g["review"] = gui.add_button("Review against ground truth")
         g["upload_prediction"] = gui.add_upload_button("Upload a prediction", icon=viser.Icon.UPLOAD,
-                                                       hint="label.npy / .npz / .npy of per-point part labels")
+                                                       hint="label.npy, .npy, .npz, label JSON or labeled PLY of this scan")
         g["worst"] = gui.add_button("Jump to worst part", disabled=True)
         g["leave_review"] = gui.add_button("Leave review", disabled=True, icon=viser.Icon.ARROW_BACK_UP)
         g["iou"] = gui.add_markdown("")
@@ -34,9 +34,11 @@ def build(controller, view) -> None:
         if view.review is None or not rows:
             g["iou"].content = ""
         else:
-            miou = sum(iou for _, iou in rows) / len(rows)
-            lines = [f"Reviewing **{escape(view.review_of)}**: mIoU {miou:.1f}", "", "| part | IoU |", "|---|---|"]
-            g["iou"].content = "\n".join(lines + [f"| {escape(n)} | {iou:.1f} |" for n, iou in rows])
+            ap = rows[0][2] is not None
+            lines = [f"Reviewing **{escape(view.review_of)}**: mIoU {view.review_miou:.1f}", "",
+                     "| part | IoU |" + (" AP50 |" if ap else ""), "|---|---|" + ("---|" if ap else "")]
+            lines += [f"| {escape(n)} | {iou:.1f} |" + (f" {a:.1f} |" if ap else "") for n, iou, a in rows]
+            g["iou"].content = "\n".join(lines)
         g["worst"].disabled = view.review is None or not rows
         g["leave_review"].disabled = view.review is None
         if view.review is None and "color" in g and g["color"].value != view.mode and view.mode in g["color"].options:
