@@ -565,3 +565,49 @@ def test_download_sends_the_scans_labels_to_the_browser(studio):
     assert sorted(names) == sorted(f"{k.rsplit('.', 1)[0]}.ply" for k in studio.scan_keys())
     c.wait(lambda: f"({len(names)} files inside)" in c.texts(), 5, "the count")
     c.close()
+
+
+def _write_npz_scan(path, scan, xyz) -> None:
+    from pipeline.atomic import atomic_write_bytes
+    from pipeline.demo import npz_bytes
+
+    atomic_write_bytes(path, npz_bytes(xyz=xyz.astype(np.float32), rgb=scan.rgb, normal=scan.normal, sem=scan.sem, ins=scan.ins))
+    atomic_write_bytes(path.with_suffix(".json"), json.dumps({"category": "Chair", "parts": list(scan.parts)}).encode())
+
+
+F16 = 2e-3  # viser sends point positions as float16
+
+
+def test_up_axis_and_quarter_turns(studio, tmp_path):
+    from pipeline.demo import generate
+    from pipeline.formats import load_scan
+    from pipeline.orientation import rotate90, up_rotation
+    from pipeline.project import Project
+
+    chair = generate("Chair", seed=3, points=POINTS)
+    _write_npz_scan(tmp_path / "upright.npz", chair, chair.xyz)
+    upright = load_scan(tmp_path / "upright.npz")
+    # The same chair as a z-up scanner writes it: (x, y, z) y-up is (x, -z, y) z-up.
+    zup = studio.project.scans_dir / "zup.npz"
+    _write_npz_scan(zup, chair, chair.xyz.astype(np.float64) @ up_rotation("z"))
+    c = connect(studio)
+    view = next(iter(studio.views.values()))
+    studio.controller.emit_all("scans")  # the file was copied into scans/ by hand
+    c.wait(lambda: any(o.startswith("zup.npz") for o in c.props("Scan")["options"]), 5, "the z-up scan listed")
+    c.set_value("Scan", "zup.npz (new)")
+    c.click_button("Load scan")
+    c.wait(lambda: view.key == "zup.npz" and view.session is not None, 60, "the z-up scan")
+    lying = c.points()
+    assert not np.allclose(lying, upright.xyz, atol=F16)  # on its side
+    c.set_value("Up axis", "z")
+    c.wait(lambda: np.allclose(c.points(), upright.xyz, atol=F16), 10, "the same points, in the same order, upright")
+    assert np.allclose(Project.open(studio.project.folder).scan_rotation("zup.npz"), up_rotation("z"))
+    labels = view.session.sem.copy()
+    before = c.points()
+    c.set_value("Turn 90°", "Y")  # the Y button of the group
+    c.wait(lambda: np.allclose(c.points(), before @ rotate90("y").T, atol=2 * F16), 10, "the quarter turn")
+    c.wait(lambda: c.value("Up axis") == "turned", 5, "no single up axis now")
+    assert np.array_equal(view.session.sem, labels)  # labels are per point: a turn keeps them
+    # exports go back to the file's own coordinates
+    assert np.allclose(view.session.labeled_scan().original_xyz(), load_scan(zup).original_xyz(), atol=1e-4)
+    c.close()

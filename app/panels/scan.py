@@ -1,10 +1,14 @@
-"""Scan panel: the project's scans (with new / edited / pushed), Load, Upload, the status line."""
+"""Scan panel: the project's scans (with new / edited / pushed), Load, Upload, the status line,
+and the scan's orientation (its file's up axis, quarter turns)."""
 
 from __future__ import annotations
 
 import viser
 
 from app.panels import bind
+from pipeline.orientation import UP_AXES
+
+TURNED = "turned"  # the Up axis choice after 90° turns that match no single axis
 
 
 def labels(controller) -> tuple[str, ...]:
@@ -22,7 +26,16 @@ def build(controller, view) -> None:
         g["load"] = gui.add_button("Load scan", icon=viser.Icon.FOLDER_OPEN)
         g["upload"] = gui.add_upload_button("Upload scan", icon=viser.Icon.UPLOAD, hint="PLY, PCD, XYZ, NPZ, OBJ, GLB, STL")
         g["status"] = gui.add_markdown(view.status)
+        g["up"] = gui.add_dropdown("Up axis", UP_AXES + (TURNED,), initial_value="y",
+                                   hint="the axis that points up in the scan's file (z for most scanners and CAD tools)")
+        g["rotate"] = gui.add_button_group("Turn 90°", ("X", "Y", "Z"), hint="a quarter turn about the x, y or z axis")
 
+    def up_chosen() -> None:
+        if g["up"].value in UP_AXES:
+            controller.set_up(view, g["up"].value)
+
+    g["up"].on_update(bind(view, up_chosen))
+    g["rotate"].on_click(bind(view, lambda: controller.rotate(view, g["rotate"].value.lower())))
     g["load"].on_click(bind(view, lambda: controller.load(view, key_of(g["scan"].value))))
     g["upload"].on_upload(bind(view, lambda: controller.upload(view, g["upload"].value.name, g["upload"].value.content)))
 
@@ -33,6 +46,11 @@ def build(controller, view) -> None:
             match = [o for o in options if key_of(o) == view.key]
             if match:
                 g["scan"].value = match[0]
+
+    def orientation(view) -> None:
+        up = controller.up_of(view.key) if view.key else "y"
+        if g["up"].value != (up or TURNED):
+            g["up"].value = up or TURNED
 
     def status(view) -> None:
         g["status"].content = view.status
@@ -47,3 +65,5 @@ def build(controller, view) -> None:
     view.on("scan", refresh_list)  # the dropdown names the scan on screen (also after an upload)
     view.on("labels", edited)
     view.on("status", status)
+    view.on("scan", orientation)
+    view.on("orientation", orientation)
