@@ -3,7 +3,7 @@ control panel does not cover. Pure numpy (`fit_pose`) plus `fit`, which writes a
 CameraHandle (position, look_at, up_direction); no GUI code.
 
 viser floats its control panel over the top-right of the canvas (control_width "large" = 24 em
-= 384 px, 15 px from the edges; below 576 px wide it becomes a bottom sheet). The scan's bounding
+= 384 CSS px, 15 px from the edges; below 576 px wide it becomes a bottom sheet). The scan's bounding
 sphere is centered in the free left part and sized to fit it with a margin; the camera keeps the
 usual front-right-above direction, and orbits about the point straight ahead of it.
 """
@@ -24,6 +24,17 @@ MOBILE_PX = 576  # narrower than this, viser shows the panel as a bottom sheet
 MARGIN = 0.88  # the sphere's projected radius as a fraction of the free half-size
 
 
+# viser reports the canvas's drawing buffer (CSS pixels x an adaptive device pixel ratio), but the
+# panel is sized in CSS pixels: this hidden image asks the page for its CSS size once and on every
+# resize, into localStorage, where the server reads it (viser's client.local_storage).
+CSS_KEY = "partslip-css"
+CSS_PROBE = (
+    '<img src="data:," alt="" style="display:none" onerror="'
+    f"const f=()=>localStorage.setItem('viser-user:{CSS_KEY}',innerWidth+','+innerHeight);f();"
+    "addEventListener('resize',f);this.onerror=null\">"
+)
+
+
 @dataclass(frozen=True)
 class Canvas:
     """What the client reported: vertical fov (radians) and canvas size in pixels."""
@@ -32,15 +43,17 @@ class Canvas:
     width: int
     height: int
     reported: bool  # False: defaults, the client has not reported its camera yet
+    scale: float = 1.0  # canvas pixels per CSS pixel (1 until the page told its CSS size)
 
     def free_width(self, panel_px: int = PANEL_PX) -> float:
         """Width of the canvas left of the control panel (all of it on a phone-sized canvas)."""
-        if self.width < MOBILE_PX:
+        if self.width / self.scale < MOBILE_PX:
             return float(self.width)
-        return float(max(self.width - panel_px - 2 * PANEL_PAD_PX, self.width * 0.3))
+        return float(max(self.width - (panel_px + 2 * PANEL_PAD_PX) * self.scale, self.width * 0.3))
 
 
-def canvas_of(camera) -> Canvas:
+def canvas_of(camera, css: tuple[float, float] | None = None) -> Canvas:
+    """The client's canvas; `css` is the page's CSS size (CSS_PROBE), when known."""
     try:
         fov = float(camera.fov)
         width, height = int(camera.image_width), int(camera.image_height)
@@ -48,7 +61,16 @@ def canvas_of(camera) -> Canvas:
         return Canvas(float(DEFAULT_FOV), *DEFAULT_SIZE, reported=False)
     if width <= 0 or height <= 0:
         return Canvas(fov, *DEFAULT_SIZE, reported=False)
-    return Canvas(fov, width, height, reported=True)
+    scale = width / css[0] if css and css[0] > 0 else 1.0
+    return Canvas(fov, width, height, reported=True, scale=scale)
+
+
+def parse_css(text: str | None) -> tuple[float, float] | None:
+    try:
+        w, h = (float(v) for v in (text or "").split(","))
+    except ValueError:
+        return None
+    return (w, h) if w > 0 and h > 0 else None
 
 
 def bounding_sphere(xyz: np.ndarray) -> tuple[np.ndarray, float]:
@@ -78,9 +100,9 @@ def fit_pose(xyz: np.ndarray, canvas: Canvas, direction=DIRECTION, up=UP, panel_
     return look_at + direction * distance, look_at
 
 
-def fit(camera, xyz: np.ndarray, direction=DIRECTION, up=UP) -> tuple[np.ndarray, Canvas]:
+def fit(camera, xyz: np.ndarray, css: tuple[float, float] | None = None, direction=DIRECTION, up=UP) -> tuple[np.ndarray, Canvas]:
     """Point a viser CameraHandle at the points; returns the position it set and the canvas used."""
-    canvas = canvas_of(camera)
+    canvas = canvas_of(camera, css)
     position, look_at = fit_pose(xyz, canvas, direction, up)
     look_at_t, position_t = tuple(float(v) for v in look_at), tuple(float(v) for v in position)
     camera.look_at = look_at_t  # first: it marks the state as set, which the position setter needs
@@ -90,12 +112,13 @@ def fit(camera, xyz: np.ndarray, direction=DIRECTION, up=UP) -> tuple[np.ndarray
     return position, canvas
 
 
-def projected_extent(camera, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(min, max) pixel coordinates of the points as the client's camera shows them (tests)."""
+def projected_extent(camera, xyz: np.ndarray, css: tuple[float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(min, max) coordinates of the points as the client's camera shows them, in CSS pixels
+    when `css` is known, else canvas pixels (tests)."""
     from app.picking import Camera
 
-    canvas = canvas_of(camera)
+    canvas = canvas_of(camera, css)
     cam = Camera.from_wxyz(camera.position, camera.wxyz, canvas.fov, canvas.width / canvas.height)
     uv, _ = cam.project(np.asarray(xyz, dtype=np.float64))
-    px = uv * [canvas.width, canvas.height]
+    px = uv * [canvas.width, canvas.height] / canvas.scale
     return px.min(axis=0), px.max(axis=0)

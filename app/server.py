@@ -121,12 +121,14 @@ class Studio:
         client.camera.on_update(lambda camera: guard(view, self._camera_reported, view))
         view.on("scan", self._remember)
         build_all(self.controller, view)
+        client.gui.add_html(cameras.CSS_PROBE)  # tells the page's CSS size (app.camera)
         # Ask the browser which scan it showed before a reload; viser reads the answer only
         # after this connect handler returns, so the first load runs in its own thread.
         threading.Thread(target=self._first_load, args=(view,), name="first load", daemon=True).start()
 
     def _first_load(self, view: ClientView) -> None:
         keys = self.controller.scan_keys()
+        view.css = self._css_size(view)
         if keys:
             remembered = self._remembered(view)
             guard(view, self.controller.load, view, remembered if remembered in keys else keys[0])
@@ -166,7 +168,7 @@ class Studio:
         """Fit what the tab shows (view.focus, else the shown points) inside the free canvas."""
         idx = view.focus if view.focus is not None and len(view.focus) else view.shown
         xyz = view.info.scan.xyz if len(idx) == view.info.scan.n else view.info.scan.xyz[idx]
-        view.fitted = cameras.fit(view.client.camera, xyz)
+        view.fitted = cameras.fit(view.client.camera, xyz, view.css)
 
     def _frame(self, view: ClientView) -> None:
         if view.info is not None:
@@ -174,17 +176,28 @@ class Studio:
 
     def _camera_reported(self, view: ClientView) -> None:
         """Fit again when the last fit guessed the canvas (the first report arrives after the first
-        load) or the canvas changed size while the camera was still where the fit put it."""
+        load; the page's CSS size a little later) or the canvas changed size while the camera was
+        still where the fit put it."""
         if view.fitted is None or view.info is None:
             return
         position, canvas = view.fitted
-        now = cameras.canvas_of(view.client.camera)
+        now = cameras.canvas_of(view.client.camera, view.css)
         if not now.reported:
             return
         resized = (now.width, now.height) != (canvas.width, canvas.height)
+        if view.css is None or resized:
+            view.css = self._css_size(view)
+            now = cameras.canvas_of(view.client.camera, view.css)
         untouched = np.allclose(view.client.camera.position, position, atol=1e-4)
-        if not canvas.reported or (resized and untouched):
+        rescaled = abs(now.scale - canvas.scale) > 1e-3
+        if not canvas.reported or (untouched and (resized or rescaled)):
             self._frame_camera(view)
+
+    def _css_size(self, view: ClientView) -> tuple[float, float] | None:
+        try:
+            return cameras.parse_css(view.client.local_storage.get_item(cameras.CSS_KEY, timeout=REMEMBER_TIMEOUT_S))
+        except (RuntimeError, TimeoutError):
+            return None
 
     def _review_camera(self, view: ClientView) -> None:
         """Keep the camera from before a review; put it back when the review ends."""

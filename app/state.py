@@ -59,6 +59,7 @@ class ClientView:
     camera_saved: tuple | None = None  # (position, look_at, up) from before the review (the viewer's)
     status: str = "No scan loaded."
     fitted: tuple | None = None  # (camera position, app.camera.Canvas) of the last fit
+    css: tuple[float, float] | None = None  # the page's CSS size, when it told it (app.camera.CSS_PROBE)
     cloud: object | None = None
     cache: tuple[str, int, np.ndarray] | None = None  # (color mode, session version, (N, 3) colors)
     gui: dict = field(default_factory=dict, repr=False)  # the panels' handles, by name
