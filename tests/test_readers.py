@@ -88,3 +88,15 @@ def test_binary_ply_after_a_list_element(tmp_path):
     notes["text"] = [np.arange(3, dtype=np.uint8), np.arange(5, dtype=np.uint8)]
     PlyData([PlyElement.describe(notes, "note", val_types={"text": "u1"}), PlyElement.describe(_vertices(), "vertex")]).write(str(tmp_path / "n.ply"))
     np.testing.assert_allclose(load_scan(tmp_path / "n.ply").original_xyz(), XYZ, atol=1e-4)
+
+
+def test_bench_load_readers_measures_each_reader(tmp_path, capsys, monkeypatch):
+    from app.cli import main
+    from app.commands import bench_load
+
+    monkeypatch.setattr(bench_load, "PLY_POINTS", 5_000)  # the real bench uses 1M; the plumbing is the same
+    monkeypatch.setattr(bench_load, "RAW_DATA", tmp_path / "no-data")
+    assert main(["bench", "load", "--readers", "--repeat", "1"]) == 0
+    out = capsys.readouterr().out
+    for reader in ("plyfile (used)", "own frombuffer (former)", "binary_compressed PCD: pypcd4", "ascii PCD: own (used)", "ascii PCD: pypcd4"):
+        assert reader in out, out

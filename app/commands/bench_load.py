@@ -106,7 +106,7 @@ def reader_rows(ply: Path, tmp: Path, repeat: int) -> list[tuple[str, float, flo
         (f"parse {n:,}-pt binary PLY: own frombuffer (former)", lambda: own_binary_ply(ply)),
         (f"parse {small:,}-pt ascii PLY: own (used)", lambda: read_ply_vertices(ascii_ply)),
         (f"parse {small:,}-pt ascii PLY: plyfile", lambda: plyfile_read(ascii_ply)),
-        (f"parse {n:,}-pt binary PCD: pypcd4 (used)", lambda: pypcd4.PointCloud.from_path(pcd["binary"]).pc_data),
+        (f"parse {n:,}-pt binary PCD: pypcd4 (used)", lambda: pypcd4.PointCloud.from_path(pcd["binary"]).pc_data.copy()),
         (f"parse {n:,}-pt binary PCD: own frombuffer (former)", lambda: own_binary_pcd(pcd["binary"])),
         (f"parse {n:,}-pt binary_compressed PCD: pypcd4 (used)", lambda: pypcd4.PointCloud.from_path(pcd["binary_compressed"]).pc_data),
         (f"parse {n:,}-pt ascii PCD: own (used)", lambda: own_ascii_pcd(pcd["ascii"])),
