@@ -715,13 +715,15 @@ def load_scan(path: str | Path, point_limit: int = DEFAULT_POINT_LIMIT, display_
 
 @contextmanager
 def renamed_errors(path: str | Path, display_name: str | None):
-    """Messages are built with the path; this puts the user's name of the file in its place."""
+    """Messages are built with the path; this puts the user's name of the file in its place (and
+    names files beside it, such as an NPZ's .json, by their own name without the folder)."""
     try:
         yield
     except PartslipError as exc:
-        if display_name is None or str(path) not in str(exc):
+        folder = str(Path(path).parent) + "/"
+        if display_name is None or (str(path) not in str(exc) and folder not in str(exc)):
             raise
-        raise type(exc)(str(exc).replace(str(path), display_name)) from None
+        raise type(exc)(str(exc).replace(str(path), display_name).replace(folder, "")) from None
 
 
 def _load_scan(path: Path, point_limit: int) -> Scan:

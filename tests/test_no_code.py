@@ -137,3 +137,15 @@ def test_cli_import_gives_one_error_line_and_exit_2(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and "evil.npz" in lines[0], proc.stderr
     assert not marker.exists() and not (tmp_path / "out.npz").exists()
+
+
+def test_display_name_hides_the_temporary_folder_also_for_files_beside_it(tmp_path):
+    np.savez(tmp_path / "tmp123.npz", xyz=np.ones((5, 3)))
+    (tmp_path / "tmp123.json").write_text("{not json")
+    with pytest.raises(ScanError) as info:
+        load_scan(tmp_path / "tmp123.npz", display_name="chair.npz")
+    assert str(tmp_path) not in str(info.value) and "tmp123.json" in str(info.value)
+    (tmp_path / "cut.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 9\nproperty float x\n")
+    with pytest.raises(ScanError) as info:
+        load_scan(tmp_path / "cut.ply", display_name="my scan.ply")
+    assert str(info.value).startswith("my scan.ply: ") and str(tmp_path) not in str(info.value)
