@@ -138,7 +138,8 @@ class Studio:
 
     def _remember(self, view: ClientView) -> None:
         """The browser keeps which scan it shows (localStorage), so a reload opens that one."""
-        view.client.local_storage.set_item(self._storage_key(), view.key)
+        if view.client.client_id in self.controller.views:  # not after the tab went
+            view.client.local_storage.set_item(self._storage_key(), view.key)
 
     def _remembered(self, view: ClientView) -> str | None:
         try:
