@@ -107,6 +107,18 @@ def test_first_screen_load_review_up_axis_and_download(tmp_path):
             view = next(iter(studio.views.values()))
             assert_inside(view, settled_shot(page, out / "1_first_open.png", shots), "first open")
 
+            # Typed part names apply on Enter; the key F fits the view again.
+            parts = page.locator('input[value="arm, back, leg, seat, wheel"]').first
+            parts.fill("seat, back, leg, arm, wheel")
+            page.keyboard.press("Enter")  # the input keeps the focus
+            wait_until(lambda: view.session.parts == ("seat", "back", "leg", "arm", "wheel"), 20, "the parts applied by Enter")
+            fitted = view.client.camera.position.copy()
+            view.client.camera.position = fitted * 0.3  # too close, as a user's zoom leaves it
+            wait_until(lambda: np.allclose(view.client.camera.position, fitted * 0.3, atol=1e-3), 10, "the zoom")
+            page.evaluate("document.activeElement && document.activeElement.blur()")  # hotkeys wait while typing
+            page.keyboard.press("f")
+            wait_until(lambda: np.allclose(view.client.camera.position, fitted, atol=1e-3), 10, "the F key's fit")
+
             choose(page, view.gui["scan"].value, "Table_0.npz (new)")
             page.get_by_role("button", name="Load scan", exact=True).click()
             wait_until(lambda: view.key == "Table_0.npz" and view.session is not None, 60, "the table")
