@@ -179,6 +179,8 @@ class Controller(ToolActions, ReviewActions):
         """Show the scan at once (its own labels or colors), then attach the shared session."""
         info = self.info(key)
         with view.lock:
+            if view.review is not None and view.review_saved is not None:
+                view.mode = view.review_saved[0]  # a load ends a review: back to the coloring before it
             view.key, view.info, view.session, view.review, view.review_rows = key, info, None, None, []
             view.review_saved = view.camera_saved = None
             view.cache = None  # colors of the previous scan: its version number may equal this one's

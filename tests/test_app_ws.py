@@ -488,7 +488,9 @@ def test_switching_scans_clears_the_previous_scans_lines(studio):
     c.click_button("Load scan")
     c.wait(lambda: "Kettle_0.npz" in c.texts() and re.search(r"\d+ superpoints", c.texts()), 60, "the kettle")
     assert "Proposed" not in c.texts() and "| leg |" not in c.texts()
-    assert c.props("Jump to worst part")["disabled"]
+    assert c.props("Jump to worst part")["disabled"] and c.props("Leave review")["disabled"]
+    view = next(iter(studio.views.values()))
+    assert view.mode == "part" and view.review is None  # the kettle in part colors, not review colors
     c.close()
 
 
