@@ -35,6 +35,7 @@ import numpy as np
 from app.editing import EditSession, SessionRegistry
 from app.picking import point_spacing
 from app.state import ClientView, ScanInfo
+from app.orienting import OrientActions
 from app.reviewing import ReviewActions
 from app.tools import ToolActions
 from pipeline.errors import PartslipError, ScanError
@@ -45,7 +46,7 @@ UPLOAD_LIMIT_BYTES = 200 * 1024 * 1024
 DEFAULT_REG = 0.05
 
 
-class Controller(ToolActions, ReviewActions):
+class Controller(ToolActions, ReviewActions, OrientActions):
     """Sessions, scans, store, detector and the actions over one project folder."""
 
     def __init__(self, project_dir: str | Path, detector: str | None = None, upload_limit: int = UPLOAD_LIMIT_BYTES) -> None:
@@ -229,56 +230,6 @@ class Controller(ToolActions, ReviewActions):
         self.emit_all("scans")
         self.load(view, name)
         return name
-
-    # ------------------------------------------------------------ actions: orientation
-    def up_of(self, key: str) -> str | None:
-        """The up axis whose turn the scan has now, or None for another rotation (after 90° turns)."""
-        from pipeline.orientation import UP_AXES, up_rotation
-
-        r = self.project.scan_rotation(key)
-        return next((up for up in UP_AXES if np.allclose(up_rotation(up), r)), None)
-
-    def set_up(self, view: ClientView, up: str) -> None:
-        """The scan's file is `up`-up: turn it so that axis points up (kept in project.json)."""
-        from pipeline.orientation import up_rotation
-
-        self._turn(view, up_rotation(up))
-
-    def rotate(self, view: ClientView, axis: str) -> None:
-        """A quarter turn about x, y or z on top of the scan's rotation (kept in project.json)."""
-        from pipeline.orientation import rotate90
-
-        if view.key is None:
-            raise ScanError("no scan loaded: pick a scan first, then turn it")
-        self._turn(view, rotate90(axis) @ self.project.scan_rotation(view.key))
-
-    def _turn(self, view: ClientView, rotation: np.ndarray) -> None:
-        """Give the scan `rotation` (file -> y-up) everywhere: project.json, the shared session
-        (labels and superpoints stay, they are per point), every tab's cloud, and a fresh scene
-        for Propose (its views were rendered the old way up)."""
-        from pipeline.orientation import reorient
-
-        key = view.key
-        if key is None or view.info is None:
-            raise ScanError("no scan loaded: pick a scan first, then turn it")
-        self.project.set_scan_rotation(key, rotation)
-        old = self.info(key)
-        scan = reorient(old.scan, np.asarray(rotation) @ np.asarray(old.scan.rotation, np.float64).T)
-        info = ScanInfo(scan, old.spacing)
-        with self._lock:
-            self._infos[key] = info
-            self._scenes.pop(key, None)
-        session = self.registry.loaded().get(key)
-        if session is not None:
-            with session.lock:
-                session.scan = scan  # exports follow the new turn back to the file's coordinates
-        for other in list(self.views.values()):
-            if other.key == key:
-                with other.lock:
-                    other.info, other.cache = info, None
-                other.emit("shown")
-                other.emit("orientation")
-                self.fit_view(other)
 
     # ------------------------------------------------------------ actions: propose, store, export, review
     def propose(self, view: ClientView, progress: Callable[[float, str], None] = lambda f, s: None):
