@@ -327,6 +327,11 @@ def test_review_of_the_labels_being_edited_and_of_an_upload(studio):
     c.wait(lambda: "| seat |" not in c.texts(), 5, "left by the color choice")
     c.upload("Upload a prediction", "mine.npy", _npy_bytes(scan.sem))
     c.wait(lambda: "| seat | 100.0 |" in c.texts() and "upload mine.npy" in c.texts(), 10, "the upload's review")
+    outside = studio.project.folder.parent / "outside.npy"  # a crafted client's value, not an option
+    np.save(outside, scan.sem)
+    c.set_value("Prediction", "../outside.npy")
+    c.click_button("Review against ground truth")
+    c.wait(lambda: any(n.get("body", "").startswith("../outside.npy: no such file in the project") for n in c.notifications), 10, "refused")
     c.upload("Upload a prediction", "short.npy", _npy_bytes(scan.sem[:10]))
     c.wait(lambda: any(n.get("body", "").startswith("upload short.npy: 10 labels") for n in c.notifications), 10, "the error")
     assert not any(tempfile.gettempdir() in n.get("body", "") for n in c.notifications)
