@@ -284,6 +284,9 @@ def test_two_tabs_share_one_session(studio):
     a.click_scene(origin, direction, modifier="cmd/ctrl")
     b.wait(lambda: changed(b, before_b), 10, "the other tab's recolor")
     assert (s.sem[s.points_of([s.superpoint_at(point)])] == -1).all()
+    a.set_value("Parts", "back, seat, leg, arm, wheel")
+    a.click_button("Set parts")
+    b.wait(lambda: part_buttons(b)[:2] == ["1 back", "2 seat"], 10, "the other tab's part buttons")
     a.close()
     b.close()
 

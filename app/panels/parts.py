@@ -117,4 +117,12 @@ def build(controller, view) -> None:
     view.on("session", rebuild)
     view.on("parts", rebuild)
     view.on("active", active)
-    view.on("labels", legend)
+    def labels(view) -> None:
+        """After edits (also another tab's, or a proposal): new part names rebuild the buttons."""
+        names = [f"{i + 1} {p}" for i, p in enumerate(view.session.parts)] if view.session else []
+        if [b.label for b in g["part_buttons"]] != names:
+            rebuild(view)
+        else:
+            legend(view)
+
+    view.on("labels", labels)
