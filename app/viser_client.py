@@ -191,7 +191,7 @@ class ViserClient:
         position, look_at, up = (np.asarray(v, dtype=np.float64) for v in (position, look_at, up))
         z = look_at - position
         z /= np.linalg.norm(z)
-        x = np.cross(z, -up)
+        x = np.cross(z, up)  # OpenCV camera axes: x right, y down, z forward
         x /= np.linalg.norm(x)
         y = np.cross(z, x)
         rot = np.stack([x, y, z], axis=1)

@@ -3,6 +3,8 @@ active one filled in its part color, with a check), hotkeys 1-9, and the legend.
 
 from __future__ import annotations
 
+import threading
+
 import viser
 
 from app.panels import bind, escape
@@ -28,6 +30,7 @@ def build(controller, view) -> None:
         g["legend"] = gui.add_html("")
         g["new_instance"] = gui.add_button("New instance", hint="the next click starts a new instance of the active part")
     g["part_buttons"] = []
+    rebuilding = threading.Lock()  # the action thread and the panel thread may both rebuild
 
     def category_chosen() -> None:
         view.category = g["category"].value
@@ -58,17 +61,18 @@ def build(controller, view) -> None:
     def buttons(parts: tuple[str, ...]) -> None:
         """One button per part, between Set parts and the legend (rebuilt when the names change)."""
         names = [f"{i + 1} {p}" for i, p in enumerate(parts)]
-        if [b.label for b in g["part_buttons"]] == names:
-            return
-        for b in g["part_buttons"]:
-            b.remove()
-        lo, hi = g["parts_pending"].order, g["legend"].order
-        g["part_buttons"] = []
-        with g["parts_folder"]:
-            for i, name in enumerate(names):
-                b = gui.add_button(name, color=INACTIVE, order=lo + (hi - lo) * (i + 1) / (len(names) + 1))
-                b.on_click(bind(view, lambda i=i: controller.choose_part(view, i)))
-                g["part_buttons"].append(b)
+        with rebuilding:
+            if [b.label for b in g["part_buttons"]] == names:
+                return
+            for b in g["part_buttons"]:
+                b.remove()
+            lo, hi = g["parts_pending"].order, g["legend"].order
+            g["part_buttons"] = []
+            with g["parts_folder"]:
+                for i, name in enumerate(names):
+                    b = gui.add_button(name, color=INACTIVE, order=lo + (hi - lo) * (i + 1) / (len(names) + 1))
+                    b.on_click(bind(view, lambda i=i: controller.choose_part(view, i)))
+                    g["part_buttons"].append(b)
 
     def rebuild(view) -> None:
         """The part list changed (new session or new names): buttons, text, category, legend."""
@@ -82,7 +86,7 @@ def build(controller, view) -> None:
         active(view)
 
     def active(view) -> None:
-        for i, b in enumerate(g["part_buttons"]):
+        for i, b in enumerate(list(g["part_buttons"])):
             on = i == view.active_part
             color = tuple(int(c) for c in palette.part_color(i)) if on else INACTIVE
             if b.color != color:
