@@ -54,14 +54,68 @@ class LiftOptions:
     box_iou_check: float = 0.5  # an instance is kept if some view's 2D box has IoU > this with a detection
     unverified: str = "absorb"  # instances failing the check: "absorb" into a verified neighbour, or "drop"
     naive_neighbors: int = 8  # kNN graph of points for the naive baseline's components
+    # Rules where the official src/bbox2seg.py differs; the defaults keep this module's own.
+    vote_eps: float = 0.0  # eq. 1 divides by visible + this (official 1e-6: exactly half never passes)
+    small_part_rule: str = "best"  # among passing small parts: "best" s, or "last" listed (official)
+    strict_edges: bool = False  # a point on a box edge is outside (official)
+    whole_object_points: str = "visible"  # the filter's share of the view's "visible" or "all" projected points
+    overlap_gate: float = 0.0  # a box counts for a superpoint in a view only when its IoU with the
+    # 2D box of the superpoint's visible points there is >= this (official 1e-6; 0 = always)
+    adjacency: str = "edges"  # merge candidates: superpoint graph "edges", or 3D "bbox" gap < adjacency_gap
+    adjacency_gap: float = 0.02
+    evidence_floor: float = 1e-12  # max(|I_u|_1, |I_v|_1) below this = no evidence (official 1e-3)
+    merge_without_evidence: bool = True  # official: such pairs never merge
+    check_box: str = "pixels"  # instance 2D box: index-map "pixels" extent, or min/max of point "centres"
+    check_against: str = "kept"  # the box check uses "kept" boxes or "all" (official: whole-object ones too)
 
     def __post_init__(self) -> None:
         if self.method not in ("voting", "naive"):
             raise ValueError(f"lifting method {self.method!r}: use 'voting' or 'naive'")
         if self.grouping not in ("boxes", "components"):
             raise ValueError(f"grouping {self.grouping!r}: use 'boxes' or 'components'")
-        if self.unverified not in ("absorb", "drop"):
-            raise ValueError(f"unverified {self.unverified!r}: use 'absorb' or 'drop'")
+        if self.unverified not in ("absorb", "drop", "keep_label"):
+            raise ValueError(f"unverified {self.unverified!r}: use 'absorb', 'drop' or 'keep_label'")
+        choices = {
+            "small_part_rule": ("best", "last"),
+            "whole_object_points": ("visible", "all"),
+            "adjacency": ("edges", "bbox"),
+            "check_box": ("pixels", "centres"),
+            "check_against": ("kept", "all"),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} {getattr(self, name)!r}: use one of {', '.join(allowed)}")
+
+    @classmethod
+    def official(cls) -> LiftOptions:
+        """The official release's rules (src/bbox2seg.py), so the semantic output equals its output.
+
+        Vote 0.5 with s = in-box / (visible + 1e-6); the last-listed passing small part wins; strict
+        box edges; the whole-object filter over all projected points; a box counts for a superpoint
+        only where it overlaps the superpoint's 2D box (IoU >= 1e-6); merge candidates are 3D
+        bounding boxes closer than 0.02, tau 0.2, no merge without evidence; the instance check box is
+        the min/max of the visible point centres, checked against every box of the part; an instance
+        failing it keeps its semantic label and loses only its instance id.
+        """
+        return cls(
+            vote_threshold=0.5,
+            tau=0.2,
+            size_ratio=100.0,
+            whole_object_filter=0.98,
+            box_iou_check=0.5,
+            unverified="keep_label",
+            vote_eps=1e-6,
+            small_part_rule="last",
+            strict_edges=True,
+            whole_object_points="all",
+            overlap_gate=1e-6,
+            adjacency="bbox",
+            adjacency_gap=0.02,
+            evidence_floor=1e-3,
+            merge_without_evidence=False,
+            check_box="centres",
+            check_against="all",
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -90,7 +144,7 @@ def lift(scene: Scene, detections: Detections, options: LiftOptions = LiftOption
     sem = np.where(sp_group[sp_labels] >= 0, sp_sem[sp_labels], -1).astype(np.int32)
     ins = sp_group[sp_labels].astype(np.int32)
     ins, inst_part = _compact(ins, sem)
-    best_iou, score = match_instances(scene, detections, inc, ins, inst_part, sp_s[sp_labels])
+    best_iou, score = match_instances(scene, detections, inc, ins, inst_part, sp_s[sp_labels], options)
     if options.grouping == "boxes" and inst_part.size:
         verified = best_iou > options.box_iou_check
         if options.unverified == "absorb":
@@ -98,7 +152,8 @@ def lift(scene: Scene, detections: Detections, options: LiftOptions = LiftOption
         else:
             target = np.where(verified, np.arange(inst_part.size), -1)
         ins = np.where(ins >= 0, target[np.maximum(ins, 0)], -1)
-        sem = np.where(ins >= 0, sem, -1).astype(np.int32)
+        if options.unverified != "keep_label":  # official: a failed check costs the instance id only
+            sem = np.where(ins >= 0, sem, -1).astype(np.int32)
         ins, inst_part = _compact(ins, sem)
         score = score[np.unique(target[target >= 0])]
     return Segmentation(sem=sem, ins=ins, instance_part=inst_part, instance_score=score.astype(np.float32), parts=parts)
@@ -128,8 +183,35 @@ def absorb(superpoints: Superpoints, ins: np.ndarray, inst_part: np.ndarray, ver
     return target
 
 
+def _in_boxes(uv: np.ndarray, b: np.ndarray, strict: bool) -> np.ndarray:
+    """(n, m) point-in-box test of uv (n, 2) against xyxy boxes b (m, 4); strict: edges are outside."""
+    x, y = uv[:, :1], uv[:, 1:]
+    if strict:
+        return (x > b[None, :, 0]) & (x < b[None, :, 2]) & (y > b[None, :, 1]) & (y < b[None, :, 3])
+    return (x >= b[None, :, 0]) & (x <= b[None, :, 2]) & (y >= b[None, :, 1]) & (y <= b[None, :, 3])
+
+
+def group_bounds(keys: np.ndarray, values: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """(count, 2D) xyxy-style [min..., max...] of `values` rows per key 0..count-1, and which keys occur."""
+    d = values.shape[1]
+    bounds = np.zeros((count, 2 * d))
+    present = np.zeros(count, bool)
+    if keys.size:
+        order = np.argsort(keys, kind="stable")
+        k, vals = keys[order], values[order].astype(np.float64)
+        starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+        bounds[k[starts], :d] = np.minimum.reduceat(vals, starts, axis=0)
+        bounds[k[starts], d:] = np.maximum.reduceat(vals, starts, axis=0)
+        present[k[starts]] = True
+    return bounds, present
+
+
 def incidence(scene: Scene, detections: Detections, options: LiftOptions) -> Incidence:
-    """One pass over the views: point-in-box tests for visible points only, aggregated per superpoint."""
+    """One pass over the views: point-in-box tests for visible points only, aggregated per superpoint.
+
+    With `overlap_gate` > 0 a box counts for a superpoint in a view only when it overlaps the 2D
+    box of the superpoint's visible points there (official: IoU >= 1e-6, so a superpoint seen as
+    one point or a line, or a tiny box inside a huge superpoint, never counts)."""
     views, labels = scene.views, scene.superpoints.labels
     n, s_count, k, m = scene.scan.n, scene.superpoints.count, views.k, detections.m
     j_count = len(detections.parts)
@@ -147,15 +229,20 @@ def incidence(scene: Scene, detections: Detections, options: LiftOptions) -> Inc
             continue
         box_idx = box_idx[np.argsort(-detections.score[box_idx], kind="stable")]  # best score first
         uv = views.uv[v, vis]
-        b = detections.boxes[box_idx]
-        inside = (
-            (uv[:, :1] >= b[None, :, 0]) & (uv[:, :1] <= b[None, :, 2]) & (uv[:, 1:] >= b[None, :, 1]) & (uv[:, 1:] <= b[None, :, 3])
-        )  # (n_v, m_v)
-        ok = np.count_nonzero(inside, axis=0) < options.whole_object_filter * vis.size
+        b = detections.boxes[box_idx].astype(np.float64)
+        inside = _in_boxes(uv, b, options.strict_edges)  # (n_v, m_v)
+        if options.whole_object_points == "all":  # official: share of every projected point
+            share = np.count_nonzero(_in_boxes(views.uv[v], b, options.strict_edges), axis=0) / n
+        else:
+            share = np.count_nonzero(inside, axis=0) / vis.size
+        ok = share < options.whole_object_filter
         kept[box_idx[ok]] = True
-        inside, box_idx = inside[:, ok], box_idx[ok]
+        inside, box_idx, b = inside[:, ok], box_idx[ok], b[ok]
         if box_idx.size == 0:
             continue
+        if options.overlap_gate > 0:
+            sp_2d, _ = group_bounds(labels[vis], uv, s_count)
+            inside &= (_box_iou(sp_2d[:, None, :], b[None, :, :]) >= options.overlap_gate)[labels[vis]]
         box_part = detections.part[box_idx]
         for j in np.unique(box_part):  # eq. 1 counts a point once per view, however many boxes of j hold it
             sp_part[:, j] += np.bincount(labels[vis[inside[:, box_part == j].any(axis=1)]], minlength=s_count)
@@ -180,16 +267,19 @@ def vote(inc: Incidence, parts: tuple[str, ...], options: LiftOptions) -> tuple[
 
     Returns each superpoint's part (-1 when no part reaches the threshold) and its s for that part.
     """
-    seen = inc.sp_visible.sum(axis=1)
-    s = inc.sp_part / np.maximum(seen, 1)[:, None]
+    seen = inc.sp_visible.sum(axis=1)[:, None]
+    s = np.where(seen > 0, inc.sp_part / np.where(seen > 0, seen + options.vote_eps, 1), 0.0)
     if s.shape[1] == 0:
         return np.full(s.shape[0], -1, np.int32), np.zeros(s.shape[0])
     passing = s >= options.vote_threshold
     ranked = np.where(passing, s, -1.0)
-    if options.small_part_priority:
-        small = np.array([p in options.small_parts for p in parts])
+    small = np.array([p in options.small_parts for p in parts]) & options.small_part_priority
+    if options.small_part_rule == "best":
         ranked = ranked + np.where(passing & small[None, :], 2.0, 0.0)
     best = ranked.argmax(axis=1)
+    if options.small_part_rule == "last":  # official: the last-listed passing small part, whatever its s
+        small_pass = (passing & small[None, :])[:, ::-1]
+        best = np.where(small_pass.any(axis=1), s.shape[1] - 1 - small_pass.argmax(axis=1), best)
     label = np.where(passing.any(axis=1), best, -1).astype(np.int32)
     return label, np.where(label >= 0, s[np.arange(s.shape[0]), best], 0.0)
 
@@ -199,32 +289,51 @@ def group_boxes(scene: Scene, detections: Detections, inc: Incidence, sp_sem: np
 
     I_u[m] = share of u's visible points in view(m) inside box m, over the boxes of their part in the
     views where both are seen; merge when |I_u - I_v|_1 / max(|I_u|_1, |I_v|_1) < tau and the sizes
-    differ less than `size_ratio`. Pairs without any such box (no evidence either way) merge.
+    differ less than `size_ratio`. Pairs without evidence (that max below `evidence_floor`) merge
+    unless `merge_without_evidence` is off (official). Adjacent: an edge of the superpoint graph,
+    or (`adjacency="bbox"`, official) 3D bounding boxes less than `adjacency_gap` apart.
     """
-    edges = scene.superpoints.edges
-    if edges.size == 0:
-        return _components(edges, sp_sem)
-    u, v = edges[:, 0], edges[:, 1]
+    pairs = _adjacent_pairs(scene, sp_sem, options)
+    if pairs.size == 0:
+        return _components(pairs, sp_sem)
+    u, v = pairs[:, 0], pairs[:, 1]
     same = (sp_sem[u] >= 0) & (sp_sem[u] == sp_sem[v])
     sizes = np.bincount(scene.superpoints.labels, minlength=scene.superpoints.count).astype(np.float64)
     ratio = np.maximum(sizes[u], sizes[v]) / np.maximum(np.minimum(sizes[u], sizes[v]), 1)
     cand = np.flatnonzero(same & (ratio < options.size_ratio))
     u, v = u[cand], v[cand]
-    merge = np.ones(cand.size, bool)
+    merge = np.full(cand.size, options.merge_without_evidence)
     boxes = np.flatnonzero(inc.kept)
     if cand.size and boxes.size:
         vis = inc.sp_visible
         cover = inc.sp_box[:, boxes].toarray() / np.maximum(vis[:, detections.view[boxes]], 1)  # (S, B)
-        both = (vis[u] > 0) & (vis[v] > 0)  # (E, K)
-        mask = both[:, detections.view[boxes]] & (detections.part[boxes][None, :] == sp_sem[u][:, None])
-        iu, iv = np.where(mask, cover[u], 0.0), np.where(mask, cover[v], 0.0)
-        norm = np.maximum(iu.sum(axis=1), iv.sum(axis=1))
-        dist = np.abs(iu - iv).sum(axis=1) / np.maximum(norm, 1e-12)
-        merge = (norm == 0) | (dist < options.tau)
+        for lo in range(0, cand.size, 20000):  # chunks keep the (pairs, boxes) arrays small
+            cu, cv = u[lo : lo + 20000], v[lo : lo + 20000]
+            both = (vis[cu] > 0) & (vis[cv] > 0)  # (E, K)
+            mask = both[:, detections.view[boxes]] & (detections.part[boxes][None, :] == sp_sem[cu][:, None])
+            iu, iv = np.where(mask, cover[cu], 0.0), np.where(mask, cover[cv], 0.0)
+            norm = np.maximum(iu.sum(axis=1), iv.sum(axis=1))
+            dist = np.abs(iu - iv).sum(axis=1) / np.maximum(norm, 1e-12)
+            merge[lo : lo + 20000] = np.where(norm < options.evidence_floor, options.merge_without_evidence, dist < options.tau)
     s = scene.superpoints.count
     graph = sparse.coo_matrix((np.ones(int(merge.sum())), (u[merge], v[merge])), shape=(s, s))
     _, comp = connected_components(graph, directed=False)
     return np.where(sp_sem >= 0, comp, -1).astype(np.int64)
+
+
+def _adjacent_pairs(scene: Scene, sp_sem: np.ndarray, options: LiftOptions) -> np.ndarray:
+    """(E, 2) superpoint pairs that may merge: graph edges, or same-part pairs whose 3D boxes are near."""
+    if options.adjacency == "edges":
+        return scene.superpoints.edges.reshape(-1, 2)
+    box3d, _ = group_bounds(scene.superpoints.labels, scene.scan.xyz, scene.superpoints.count)
+    out = []
+    for j in np.unique(sp_sem[sp_sem >= 0]):
+        idx = np.flatnonzero(sp_sem == j)
+        lo, hi = box3d[idx, :3], box3d[idx, 3:]
+        gap = np.maximum((lo[:, None, :] - hi[None, :, :]).max(axis=2), (lo[None, :, :] - hi[:, None, :]).max(axis=2))
+        a, b = np.nonzero(np.triu(gap < options.adjacency_gap, k=1))
+        out.append(np.stack([idx[a], idx[b]], axis=1))
+    return np.concatenate(out).astype(np.int64) if out else np.zeros((0, 2), np.int64)
 
 
 def _components(edges: np.ndarray, sp_sem: np.ndarray) -> np.ndarray:
@@ -278,11 +387,23 @@ def _box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
 
 
-def _instance_iou(scene: Scene, detections: Detections, inc: Incidence, ins: np.ndarray, inst_part: np.ndarray):
-    """(I, B) IoU of each instance's 2D box with each kept same-part box in that box's view (0 elsewhere)."""
+def centre_boxes(scene: Scene, ins: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Like `instance_boxes`, but each box is the min/max of the visible points' projected centres (official)."""
+    views = scene.views
+    boxes = np.zeros((views.k, count, 4))
+    seen = np.zeros((views.k, count))
+    for v in range(views.k):
+        pts = np.flatnonzero(views.visible[v] & (ins >= 0))
+        seen[v] = np.bincount(ins[pts], minlength=count)
+        boxes[v], _ = group_bounds(ins[pts], views.uv[v, pts], count)
+    return boxes, seen
+
+
+def _instance_iou(scene: Scene, detections: Detections, inc: Incidence, ins: np.ndarray, inst_part: np.ndarray, options: LiftOptions):
+    """(I, B) IoU of each instance's 2D box with each checked same-part box in that box's view (0 elsewhere)."""
     count = inst_part.size
-    boxes_2d, seen = instance_boxes(scene, ins, count)
-    kept = np.flatnonzero(inc.kept)
+    boxes_2d, seen = (centre_boxes if options.check_box == "centres" else instance_boxes)(scene, ins, count)
+    kept = np.flatnonzero(inc.kept) if options.check_against == "kept" else np.arange(detections.m)
     views = detections.view[kept]
     iou = _box_iou(boxes_2d[views].transpose(1, 0, 2), detections.boxes[kept][None, :, :].astype(np.float64))  # (I, B)
     valid = (inst_part[:, None] == detections.part[kept][None, :]) & (seen[views].T > 0)
@@ -290,7 +411,13 @@ def _instance_iou(scene: Scene, detections: Detections, inc: Incidence, ins: np.
 
 
 def match_instances(
-    scene: Scene, detections: Detections, inc: Incidence, ins: np.ndarray, inst_part: np.ndarray, point_s: np.ndarray
+    scene: Scene,
+    detections: Detections,
+    inc: Incidence,
+    ins: np.ndarray,
+    inst_part: np.ndarray,
+    point_s: np.ndarray,
+    options: LiftOptions = LiftOptions(),
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per instance: best IoU over views with a same-part box (the keep test) and a confidence.
 
@@ -302,7 +429,7 @@ def match_instances(
     count = inst_part.size
     if count == 0:
         return np.zeros(0), np.zeros(0)
-    iou, kept, seen = _instance_iou(scene, detections, inc, ins, inst_part)
+    iou, kept, seen = _instance_iou(scene, detections, inc, ins, inst_part, options)
     match = iou * detections.score[kept][None, :]
     per_view = np.zeros((count, scene.views.k))
     for v in np.unique(detections.view[kept]):

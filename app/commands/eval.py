@@ -16,7 +16,7 @@ import json
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="folder of labeled scans (labeled-scan NPZ + .json, or other labeled formats)")
     parser.add_argument("--detector", required=True, metavar="SPEC", help="detector spec: prototype, owlv2:<folder>, simulated:mild, ...")
-    parser.add_argument("--lifting", choices=("voting", "naive"), default="voting", help="superpoint voting (default) or the naive baseline")
+    parser.add_argument("--lifting", choices=("voting", "naive", "official"), default="voting", help="superpoint voting (default), the naive baseline, or the official release's rules (LiftOptions.official())")
     parser.add_argument(
         "--grouping", choices=("boxes", "components"), default="boxes", help="instances from box coverage (default) or connected components"
     )
@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.lifting import LiftOptions
 
     detector = load_detector(args.detector)
-    options = LiftOptions(method=args.lifting, grouping=args.grouping)
+    options = LiftOptions.official() if args.lifting == "official" else LiftOptions(method=args.lifting, grouping=args.grouping)
     (report,) = evaluate(args.data, detector, [options], shots=args.shots, seed=args.seed, limit=args.limit)
     print(f"shots {args.shots}" + (f" (seed {args.seed})" if args.shots else ""))
     print(format_report(report))
