@@ -117,3 +117,72 @@ def build_owlv2(folder: str | Path, image_size: int = 96, seed: int = 0) -> Path
     CLIPTokenizer(vocab=vocab, merges=merges).save_pretrained(folder)
     Owlv2ImageProcessorPil(size={"height": image_size, "width": image_size}).save_pretrained(folder)
     return folder
+
+
+# The published architectures, written from the checkpoints' config.json / model cards (random
+# weights: `partslip bench detect --size` measures speed and memory only, never quality).
+PUBLISHED = {
+    "tiny": {"grounding-dino": "IDEA-Research/grounding-dino-tiny", "owlv2": "google/owlv2-base-patch16-ensemble"},
+    "base": {"grounding-dino": "IDEA-Research/grounding-dino-base", "owlv2": "google/owlv2-large-patch14-ensemble"},
+}
+# Swin-T (224, window 7) for grounding-dino-tiny, Swin-B (384, window 12) for grounding-dino-base;
+# both: BERT-base text encoder, d_model 256, 6 + 6 layers, FFN 2048, 8 heads, 4 points, 900 queries,
+# 256 text tokens, 4 feature levels; the image processor's shortest edge 800, longest 1333.
+SWIN = {
+    "tiny": dict(embed_dim=96, depths=[2, 2, 6, 2], num_heads=[3, 6, 12, 24], window_size=7, image_size=224),
+    "base": dict(embed_dim=128, depths=[2, 2, 18, 2], num_heads=[4, 8, 16, 32], window_size=12, image_size=384),
+}
+# OWLv2 B/16 at 960 px (CLIP text 512 wide, 8 heads) and L/14 at 1008 px (text 768 wide, 12 heads).
+OWL = {
+    "tiny": dict(
+        text=dict(hidden_size=512, intermediate_size=2048, num_hidden_layers=12, num_attention_heads=8),
+        vision=dict(hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12, image_size=960, patch_size=16),
+        projection_dim=512,
+    ),
+    "base": dict(
+        text=dict(hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12),
+        vision=dict(hidden_size=1024, intermediate_size=4096, num_hidden_layers=24, num_attention_heads=16, image_size=1008, patch_size=14),
+        projection_dim=768,
+    ),
+}
+
+
+def published_grounding_dino(size: str):
+    """(config, tokenizer, image size) of the published Grounding DINO `size` ("tiny" or "base")."""
+    from transformers import BertConfig, BertTokenizer, GroundingDinoConfig, SwinConfig
+
+    config = GroundingDinoConfig(
+        backbone_config=SwinConfig(**SWIN[size], mlp_ratio=4.0, patch_size=4, out_indices=[2, 3, 4]),
+        text_config=BertConfig(
+            vocab_size=30522, hidden_size=768, num_hidden_layers=12, num_attention_heads=12, intermediate_size=3072, max_position_embeddings=512
+        ),
+        d_model=256,
+        encoder_layers=6,
+        decoder_layers=6,
+        encoder_ffn_dim=2048,
+        decoder_ffn_dim=2048,
+        encoder_attention_heads=8,
+        decoder_attention_heads=8,
+        encoder_n_points=4,
+        decoder_n_points=4,
+        num_queries=900,
+        max_text_len=256,
+        num_feature_levels=4,
+    )
+    return config, BertTokenizer(vocab=bert_vocab()), (800, 1333)
+
+
+def published_owlv2(size: str):
+    """(config, tokenizer, image size) of the published OWLv2 for `size` ("tiny": B/16, "base": L/14)."""
+    from transformers import CLIPTokenizer, Owlv2Config
+
+    vocab, merges = clip_vocab_and_merges()
+    spec = OWL[size]
+    ids = dict(bos_token_id=vocab["<|startoftext|>"], eos_token_id=vocab["<|endoftext|>"], pad_token_id=vocab["<|endoftext|>"])
+    config = Owlv2Config(
+        text_config=dict(vocab_size=49408, max_position_embeddings=16, **spec["text"], **ids),
+        vision_config=dict(spec["vision"]),
+        projection_dim=spec["projection_dim"],
+    )
+    side = spec["vision"]["image_size"]
+    return config, CLIPTokenizer(vocab=vocab, merges=merges), (side, side)
