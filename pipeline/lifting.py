@@ -41,18 +41,22 @@ class LiftOptions:
     in fewer than half of the views unlabeled (harsh: 31.6 mIoU / 30.2 mAP50, naive 29.8 / 9.9),
     while 0.4/0.3 gives 38.9 / 40.8 harsh; mild it trades 1.2 mIoU for 5 mAP50 points (71.0 / 82.5,
     official 72.2 / 77.5). Components grouping: mild 65.4 / 69.4, harsh 36.1 / 36.7.
+
+    `LiftOptions.official()` sets every rule the way the official src/bbox2seg.py has it, so the
+    semantic labels and instances equal its output (100% of points on 13 of 13 fused shapes with
+    simulated boxes; the defaults' rules with vote 0.5 / tau 0.2 / "drop" agree on 96.1%, median).
     """
 
     method: str = "voting"
     grouping: str = "boxes"
     vote_threshold: float = 0.4  # label a superpoint with its best part when s reaches this
-    whole_object_filter: float = 0.98  # drop boxes holding this share of the view's visible points
+    whole_object_filter: float = 0.98  # drop boxes holding this share of the view's points (see whole_object_points)
     small_part_priority: bool = True
     small_parts: tuple[str, ...] = SMALL_PARTS
     tau: float = 0.3  # coverage distance below which adjacent superpoints merge
     size_ratio: float = 100.0  # superpoints whose sizes differ more than this never merge
     box_iou_check: float = 0.5  # an instance is kept if some view's 2D box has IoU > this with a detection
-    unverified: str = "absorb"  # instances failing the check: "absorb" into a verified neighbour, or "drop"
+    unverified: str = "absorb"  # failing the check: "absorb" into a verified neighbour, "drop", or "keep_label" (official)
     naive_neighbors: int = 8  # kNN graph of points for the naive baseline's components
     # Rules where the official src/bbox2seg.py differs; the defaults keep this module's own.
     vote_eps: float = 0.0  # eq. 1 divides by visible + this (official 1e-6: exactly half never passes)
