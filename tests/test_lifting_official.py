@@ -292,7 +292,7 @@ def test_c_a_box_counts_only_where_it_overlaps_the_superpoints_2d_box():
     d = dets([[0, 0, 5, 10]])
     assert scores(scene, d, OFFICIAL)[0][0] == -1
     assert scores(scene, d, LiftOptions(vote_threshold=0.5))[0][0] == 0
-    # A tiny box around one point of a wide superpoint: IoU 1e-4 / 700 < 1e-6, so it adds nothing.
+    # A tiny box around one point of a wide superpoint: IoU 1e-4 / 621 < 1e-6, so it adds nothing.
     wide = blocks([70])
     tiny = dets([[3.495, 3.495, 3.505, 3.505]])
     assert incidence(wide, tiny, OFFICIAL).sp_part[0, 0] == 0
