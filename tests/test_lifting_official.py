@@ -8,7 +8,7 @@ give the same semantic labels and the same instances on random synthetic scenes 
 with simulated detections (those skip without ../shared/data).
 
 Run as a script for the agreement over real fused shapes (before = vote 0.5 / tau 0.2 / drop):
-    PYTHONPATH=$PWD python tests/test_lifting_official.py --shapes 13
+    PYTHONPATH=$PWD python tests/test_lifting_official.py --shapes 13 [--detector simulated:harsh]
 """
 
 from __future__ import annotations
@@ -473,14 +473,14 @@ def test_random_scenes_exercise_the_rules():
     assert labeled > 0 and failed > 0 and instances > 12
 
 
-def real_case(path: Path, size: int, points: int | None = None):
+def real_case(path: Path, size: int, points: int | None = None, detector: str = "simulated:mild"):
     from pipeline.detectors import load_detector
     from pipeline.formats import load_scan
     from pipeline.scene import prepare
 
     scan = load_scan(path) if points is None else load_scan(path, point_limit=points)
     scene = prepare(scan, size=size)
-    return scene, load_detector("simulated:mild").detect(scene, list(scan.parts))
+    return scene, load_detector(detector).detect(scene, list(scan.parts))
 
 
 @needs_shared_data
@@ -521,6 +521,7 @@ def agreement_main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=agreement_main.__doc__)
     parser.add_argument("--shapes", type=int, default=13)
     parser.add_argument("--folder", default=str(SHARED_DATA / "fused"))
+    parser.add_argument("--detector", default="simulated:mild", help="simulated detector spec making the boxes")
     args = parser.parse_args(argv)
     paths = sorted(Path(args.folder).glob("*.npz"))
     by_category: dict[str, list[Path]] = {}
@@ -531,7 +532,7 @@ def agreement_main(argv=None) -> int:
     rows = {name: [] for name in variants}
     for path in chosen:
         start = time.perf_counter()
-        scene, d = real_case(path, size=800)
+        scene, d = real_case(path, size=800, detector=args.detector)
         sem, ins = reference_of(scene, d)
         line = [f"{path.stem:<24} {d.m:>3} boxes {scene.superpoints.count:>4} superpoints"]
         for name, options in variants.items():
