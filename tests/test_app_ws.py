@@ -240,6 +240,8 @@ def test_propose_push_and_export(studio):
     out = studio.project.folder / "exports"
     names = {p.name for p in out.iterdir()}
     assert f"Wrote {len(names)} files" in c.texts()  # every file, the view images too
+    c.wait(lambda: any(n.get("title") == "Exported" and n.get("body", "").startswith(f"{len(names)} files") for n in c.notifications),
+           5, "the export's notification (seen wherever the panel is scrolled)")
     assert {"Chair_0_label.npy", "Chair_0.ply", "Chair_0_labels.json", "Chair_0_boxes.json"} <= names
     label = np.load(out / "Chair_0_label.npy", allow_pickle=True).item()
     assert (label["semantic_seg"] == s.segmentation().sem).all()
