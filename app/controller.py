@@ -16,7 +16,8 @@ module, never the reverse. Events, each called with the ClientView:
     frame    aim the camera at view.focus (None = the whole scan)
     status   view.status changed          store   the store changed (push, polling)
     scans    the project's scan list changed (upload, push)
-    review   view.review_rows changed
+    review   a review started or ended (view.review, view.review_rows)
+    orientation  the scan was turned (up axis, 90° turns): view.info holds the turned scan
 """
 
 from __future__ import annotations
@@ -34,18 +35,18 @@ import numpy as np
 from app.editing import EditSession, SessionRegistry
 from app.picking import point_spacing
 from app.state import ClientView, ScanInfo
+from app.orienting import OrientActions
+from app.reviewing import ReviewActions
 from app.tools import ToolActions
 from pipeline.errors import PartslipError, ScanError
-from pipeline.formats import load_scan, read_label_npy
 from pipeline.project import Project
-from pipeline.scan import Scan
 
 log = logging.getLogger("partslip.app")
 UPLOAD_LIMIT_BYTES = 200 * 1024 * 1024
 DEFAULT_REG = 0.05
 
 
-class Controller(ToolActions):
+class Controller(ToolActions, ReviewActions, OrientActions):
     """Sessions, scans, store, detector and the actions over one project folder."""
 
     def __init__(self, project_dir: str | Path, detector: str | None = None, upload_limit: int = UPLOAD_LIMIT_BYTES) -> None:
@@ -59,6 +60,7 @@ class Controller(ToolActions):
         self._scene_locks: dict[str, threading.Lock] = {}
         self._detector = None
         self._store_handle = None
+        self._pushed_versions: dict[str, int] = {}  # scan -> session version the store holds
         self._lock = threading.RLock()
 
     def close(self) -> None:
@@ -79,23 +81,28 @@ class Controller(ToolActions):
     def scan_keys(self) -> list[str]:
         return [p.name for p in self.project.scan_paths()]
 
-    def scan_status(self, key: str, pushed: set[str] | None = None) -> str:
-        """pushed (in the store), edited (has an autosave), new."""
-        if key in (self.pushed_sources() if pushed is None else pushed):
-            return "pushed"
-        if (self.project.autosave_dir / f"{key}.npz").exists():
-            return "edited"
-        return "new"
+    def scan_status(self, key: str, pushed: dict[str, str] | None = None) -> str:
+        """pushed (the store holds its current labels), edited (changed since, or never pushed
+        but has an autosave), new."""
+        pushed = self.pushed_sources() if pushed is None else pushed
+        autosave = self.project.autosave_dir / f"{key}.npz"
+        session = self.registry.loaded().get(key)
+        if key in pushed:
+            if session is not None and key in self._pushed_versions:
+                return "pushed" if session.version == self._pushed_versions[key] else "edited"
+            return "edited" if autosave.exists() and autosave.stat().st_mtime > _timestamp(pushed[key]) else "pushed"
+        return "edited" if autosave.exists() or (session is not None and session.version > 0) else "new"
 
     def scan_statuses(self) -> list[tuple[str, str]]:
         pushed = self.pushed_sources()
         return [(k, self.scan_status(k, pushed)) for k in self.scan_keys()]
 
-    def pushed_sources(self) -> set[str]:
+    def pushed_sources(self) -> dict[str, str]:
+        """Source scan name -> when the store last took its labels (ISO time)."""
         try:
-            return {str(s.source) for s in self._store().shapes()}
+            return {str(s.source): s.updated for s in self._store().shapes() if s.source}
         except (ImportError, PartslipError):
-            return set()
+            return {}
 
     def categories(self) -> tuple[str, ...]:
         return tuple(sorted(set(_meta()) | set(self.project.categories)))
@@ -110,7 +117,7 @@ class Controller(ToolActions):
         path = self.project.scans_dir / key
         if not path.exists():
             raise ScanError(f"{path}: no such scan in the project; pick one from the list or upload it")
-        scan = load_scan(path)
+        scan = self.project.load_scan(path)  # turned y-up (the project's up axis or the scan's rotation)
         info = ScanInfo(scan, point_spacing(scan.xyz))
         with self._lock:
             return self._infos.setdefault(key, info)
@@ -173,7 +180,10 @@ class Controller(ToolActions):
         """Show the scan at once (its own labels or colors), then attach the shared session."""
         info = self.info(key)
         with view.lock:
+            if view.review is not None and view.review_saved is not None:
+                view.mode = view.review_saved[0]  # a load ends a review: back to the coloring before it
             view.key, view.info, view.session, view.review, view.review_rows = key, info, None, None, []
+            view.review_saved = view.camera_saved = None
             view.cache = None  # colors of the previous scan: its version number may equal this one's
             view.shown, view.focus = np.arange(info.scan.n), None
             view.active_instance, view.pending = None, []
@@ -186,6 +196,8 @@ class Controller(ToolActions):
             if view.key != key:
                 return
             view.session = session
+        if key not in self._pushed_versions and self.scan_status(key) == "pushed":
+            self._pushed_versions[key] = session.version  # loaded as the store holds it
         view.emit("session")
         notes = "; ".join(info.scan.notices)
         self.set_status(view, f"**{key}**: {info.scan.n:,} points, {session.superpoints.count} superpoints" + (f" ({notes})" if notes else ""))
@@ -210,7 +222,8 @@ class Controller(ToolActions):
         with tempfile.TemporaryDirectory() as tmp:
             probe = Path(tmp) / name
             probe.write_bytes(content)
-            scan = load_scan(probe)  # raises ScanError for unreadable files: nothing is saved
+            # raises ScanError naming the user's file for unreadable files: nothing is saved
+            scan = self.project.load_scan(probe, display_name=f"upload {name}")
         atomic_write_bytes(target, content)
         with self._lock:
             self._infos[name] = ScanInfo(scan, point_spacing(scan.xyz))
@@ -247,15 +260,18 @@ class Controller(ToolActions):
             raise ScanError("no scan loaded: pick a scan, label it, then Push")
         if not category:
             raise ScanError(f"{view.key}: choose a category before pushing, so the store knows what to tune")
-        scan = replace(session.labeled_scan(), category=category)
+        session.flush()  # the autosave is older than the push: a restart still says "pushed"
+        with session.lock:
+            version, scan = session.version, replace(session.labeled_scan(), category=category)
         shape_id = self._store().push(scan, category, source=view.key)
+        self._pushed_versions[view.key] = version
         self.emit_all("scans")
         self.emit_all("store")
         return shape_id
 
     def export(self, out_dir: Path, keys: list[str]) -> list[Path]:
-        """Write label.npy, PLY and label JSON (original coordinates) plus the COCO boxes of the
-        rendered views, for each scan with its current working labels."""
+        """Write label.npy, PLY and label JSON (original coordinates) plus the COCO boxes and the
+        view images they refer to, for each scan with its current working labels; every file written."""
         from pipeline.boxes import write_coco
         from pipeline.export import export_all
 
@@ -264,61 +280,44 @@ class Controller(ToolActions):
             scan = self.registry.get(key).labeled_scan()
             stem = Path(key).stem
             written += export_all(scan, out_dir / stem)
-            written.append(write_coco(scan, self.scene_for(key).views, out_dir, stem=stem))
+            boxes = write_coco(scan, self.scene_for(key).views, out_dir, stem=stem)
+            written += [out_dir / image["file_name"] for image in json.loads(boxes.read_text())["images"]]
+            written.append(boxes)
         return written
 
-    def review(self, view: ClientView, prediction: Path) -> list[tuple[str, float]]:
-        """Compare a prediction file with the loaded scan's ground truth; color errors; per-part IoU."""
-        info = view.info
-        if info is None or not info.scan.labeled:
-            raise ScanError("review needs a loaded scan with ground-truth labels")
-        pred_sem = read_prediction(prediction, info.scan.n)
-        rows = compare(info.scan, pred_sem)
-        view.review, view.review_rows, view.mode = pred_sem != info.scan.sem, rows, "review"
-        view.emit("colors")
-        view.emit("review")
-        return rows
+    def download(self, keys: list[str], fmt: str, zip_name: str | None = None) -> tuple[str, bytes, int]:
+        """The working labels of `keys` in `fmt` (pipeline.export.FORMATS) as one file for the
+        browser: (file name, bytes, files inside). One file stays itself; more become a zip."""
+        import io
+        import tempfile
+        import zipfile
 
-    def jump_worst(self, view: ClientView) -> None:
-        """Isolate the worst part's ground-truth points and aim the camera at them."""
-        scan = view.info.scan if view.info else None
-        if not view.review_rows or scan is None:
-            return
-        idx = np.flatnonzero(scan.sem == scan.parts.index(view.review_rows[0][0]))
-        self.show(view, idx)
-        view.focus = idx
-        view.emit("frame")
+        from pipeline.export import export_scan
 
-
-def compare(scan: Scan, pred_sem: np.ndarray) -> list[tuple[str, float]]:
-    """Per-part IoU (0-1) of predicted part labels against the scan's own, worst first."""
-    gt, rows = scan.sem, []
-    for j, name in enumerate(scan.parts):
-        inter = int(((pred_sem == j) & (gt == j)).sum())
-        union = int(((pred_sem == j) | (gt == j)).sum())
-        if union:
-            rows.append((name, inter / union))
-    return sorted(rows, key=lambda r: r[1])
+        if not keys:
+            raise ScanError("no scan loaded: pick a scan first, then Download")
+        suffix = {"label.npy": "_label.npy", "ply": ".ply", "json": "_labels.json", "npz": ".npz"}[fmt]
+        with tempfile.TemporaryDirectory() as tmp:
+            files: list[Path] = []
+            for key in keys:
+                files += export_scan(self.registry.get(key).labeled_scan(), Path(tmp) / (Path(key).stem + suffix), fmt)
+            if len(files) == 1 and zip_name is None:
+                return files[0].name, files[0].read_bytes(), 1
+            buffer = io.BytesIO()
+            with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as z:
+                for f in files:
+                    z.write(f, f.name)
+            name = zip_name or f"{Path(keys[0]).stem}_{fmt.replace('.', '_')}.zip"
+            return name, buffer.getvalue(), len(files)
 
 
-def read_prediction(path: Path, n: int) -> np.ndarray:
-    """Per-point part labels from label.npy (dict with semantic_seg), .npz (sem) or a plain .npy.
-    Nothing is unpickled but numpy arrays and plain containers (pipeline.formats.read_label_npy)."""
-    path = Path(path)
-    if not path.is_file():
-        raise ScanError(f"{path}: no such prediction file; give the path of a label.npy or .npz")
-    if path.suffix == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                sem = z["sem"] if "sem" in z else z["semantic_seg"]
-        except (OSError, ValueError, KeyError) as exc:
-            raise ScanError(f"{path}: cannot read per-point labels ({exc}); give label.npy or an .npz with 'sem'") from None
-    else:
-        sem = read_label_npy(path)["semantic_seg"]
-    sem = np.asarray(sem).astype(np.int32).ravel()
-    if sem.shape != (n,):
-        raise ScanError(f"{path}: {sem.shape[0]} labels for a scan of {n} points; is it the prediction of this scan?")
-    return sem
+def _timestamp(iso: str) -> float:
+    from datetime import datetime
+
+    try:
+        return datetime.fromisoformat(iso).timestamp()
+    except (TypeError, ValueError):
+        return 0.0
 
 
 @functools.lru_cache(maxsize=1)

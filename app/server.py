@@ -16,6 +16,7 @@ import time
 import traceback
 from pathlib import Path
 
+import numpy as np
 import viser
 
 from app import camera as cameras
@@ -26,6 +27,7 @@ from app.picking import Camera
 
 log = logging.getLogger("partslip.app")
 STATUS_PERIOD_S = 2.0
+REMEMBER_TIMEOUT_S = 3.0
 
 
 class Studio:
@@ -115,10 +117,36 @@ class Studio:
         view.on("shown", self.reshow)
         view.on("edit", self._edited)
         view.on("frame", self._frame)
+        view.on("review", self._review_camera)
+        client.camera.on_update(lambda camera: guard(view, self._camera_reported, view))
+        view.on("scan", self._remember)
         build_all(self.controller, view)
+        client.gui.add_html(cameras.CSS_PROBE)  # tells the page's CSS size (app.camera)
+        # Ask the browser which scan it showed before a reload; viser reads the answer only
+        # after this connect handler returns, so the first load runs in its own thread.
+        threading.Thread(target=self._first_load, args=(view,), name="first load", daemon=True).start()
+
+    def _first_load(self, view: ClientView) -> None:
         keys = self.controller.scan_keys()
+        view.css = self._css_size(view)
         if keys:
-            guard(view, self.controller.load, view, keys[0])
+            remembered = self._remembered(view)
+            if view.key is None:  # unless the user opened a scan meanwhile
+                guard(view, self.controller.load, view, remembered if remembered in keys else keys[0])
+
+    def _storage_key(self) -> str:
+        return f"partslip-scan:{self.controller.project.folder}"
+
+    def _remember(self, view: ClientView) -> None:
+        """The browser keeps which scan it shows (localStorage), so a reload opens that one."""
+        if view.client.client_id in self.controller.views:  # not after the tab went
+            view.client.local_storage.set_item(self._storage_key(), view.key)
+
+    def _remembered(self, view: ClientView) -> str | None:
+        try:
+            return view.client.local_storage.get_item(self._storage_key(), timeout=REMEMBER_TIMEOUT_S)
+        except (RuntimeError, TimeoutError):  # storage blocked, or an old client: the first scan
+            return None
 
     def _guard_connect(self, fn):
         @functools.wraps(fn)
@@ -139,13 +167,55 @@ class Studio:
         self._frame_camera(view)
 
     def _frame_camera(self, view: ClientView) -> None:
-        cameras.frame_scan(view.client.camera)
+        """Fit what the tab shows (view.focus, else the shown points) inside the free canvas."""
+        idx = view.focus if view.focus is not None and len(view.focus) else view.shown
+        xyz = view.info.scan.xyz if len(idx) == view.info.scan.n else view.info.scan.xyz[idx]
+        view.fitted = cameras.fit(view.client.camera, xyz, view.css)
 
     def _frame(self, view: ClientView) -> None:
-        if view.focus is None or not len(view.focus):
+        if view.info is not None:
             self._frame_camera(view)
-        else:
-            cameras.frame_points(view.client.camera, view.info.scan.xyz[view.focus])
+
+    def _camera_reported(self, view: ClientView) -> None:
+        """Fit again when the last fit guessed the canvas (the first report arrives after the first
+        load; the page's CSS size a little later) or the canvas changed size while the camera was
+        still where the fit put it."""
+        if view.fitted is None or view.info is None:
+            return
+        position, canvas = view.fitted
+        now = cameras.canvas_of(view.client.camera, view.css)
+        if not now.reported:
+            return
+        resized = (now.width, now.height) != (canvas.width, canvas.height)
+        if view.css is None or resized:
+            view.css = self._css_size(view)
+            now = cameras.canvas_of(view.client.camera, view.css)
+        untouched = np.allclose(view.client.camera.position, position, atol=1e-4)
+        rescaled = abs(now.scale - canvas.scale) > 1e-3
+        if not canvas.reported or (untouched and (resized or rescaled)):
+            self._frame_camera(view)
+
+    def _css_size(self, view: ClientView) -> tuple[float, float] | None:
+        try:
+            return cameras.parse_css(view.client.local_storage.get_item(cameras.CSS_KEY, timeout=REMEMBER_TIMEOUT_S))
+        except (RuntimeError, TimeoutError):
+            return None
+
+    def _review_camera(self, view: ClientView) -> None:
+        """Keep the camera from before a review; put it back when the review ends."""
+        cam = view.client.camera
+        if view.review is not None and view.camera_saved is None:
+            try:
+                view.camera_saved = (cam.position.copy(), cam.look_at.copy(), cam.up_direction.copy())
+            except AssertionError:  # no camera reported yet: nothing to go back to
+                view.camera_saved = None
+        elif view.review is None and view.camera_saved is not None:
+            position, look_at, up = view.camera_saved
+            view.camera_saved = None
+            cam.look_at = tuple(look_at)
+            cam.position = tuple(position)  # viser moves look_at along with the position...
+            cam.look_at = tuple(look_at)  # ...so aim again
+            cam.up_direction = tuple(up)
 
     def recolor(self, view: ClientView) -> None:
         with view.lock:

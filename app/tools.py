@@ -110,6 +110,11 @@ class ToolActions:
         view.emit("active")
 
     def set_mode(self, view: ClientView, mode: str) -> None:
+        """Another coloring; during a review, choosing one leaves the review into it."""
+        if view.review is not None and view.review_saved is not None:
+            view.review_saved = (mode, view.review_saved[1])
+            self.leave_review(view)
+            return
         view.mode = mode
         view.emit("colors")
 
@@ -137,8 +142,15 @@ class ToolActions:
         view.emit("shown")
 
     def show_all(self, view: ClientView) -> None:
+        """Every point again, and the camera back on the whole scan (after isolate / worst part)."""
         if view.info is not None:
             self.show(view, np.arange(view.info.scan.n))
+            self.fit_view(view)
+
+    def fit_view(self, view: ClientView) -> None:
+        """Frame the shown points inside the canvas the panel leaves free."""
+        view.focus = None
+        view.emit("frame")
 
     def hide(self, view: ClientView, part: str, isolate: bool) -> None:
         session = view.session

@@ -47,11 +47,16 @@ def decode_frame(frame: bytes) -> list[dict]:
 class ViserClient:
     """Connects to a viser server, records its state, sends GUI / pointer / camera / upload messages."""
 
-    def __init__(self, port: int, host: str = "127.0.0.1", timeout: float = 30.0) -> None:
+    def __init__(self, port: int, host: str = "127.0.0.1", timeout: float = 30.0, storage: dict | None = None) -> None:
+        """`storage` is the browser's localStorage; pass the same dict to a second client to
+        play a reload of the same browser."""
+        self.storage: dict[str, str] = {} if storage is None else storage
         self.ws = connect(f"ws://{host}:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None, open_timeout=timeout)
         self.gui: dict[str, dict] = {}  # uuid -> {"type", "props", "value"}
         self.scene: dict[str, dict] = {}  # name -> props
         self.notifications: list[dict] = []
+        self.downloads: dict[str, bytes] = {}  # file name -> content, once every part arrived
+        self._transfers: dict[str, tuple[str, int, dict[int, bytes]]] = {}
         self.commands: dict[str, dict] = {}  # uuid -> props
         self.messages = 0
         self.error: Exception | None = None
@@ -79,7 +84,8 @@ class ViserClient:
     def _apply(self, m: dict) -> None:
         kind = m["type"]
         if kind.startswith("Gui") and "uuid" in m and "props" in m:
-            self.gui[m["uuid"]] = {"type": kind, "props": dict(m["props"]), "value": m.get("value")}
+            self.gui[m["uuid"]] = {"type": kind, "props": dict(m["props"]), "value": m.get("value"),
+                                   "container": m.get("container_uuid")}
         elif kind == "GuiUpdateMessage" and m["uuid"] in self.gui:
             for k, v in m["updates"].items():
                 if k == "value":
@@ -98,6 +104,21 @@ class ViserClient:
             self.notifications.append(dict(m["props"]))
         elif kind == "RegisterCommandMessage":
             self.commands[m["uuid"]] = dict(m["props"])
+        elif kind == "FileTransferStartDownload":
+            self._transfers[m["transfer_uuid"]] = (m["filename"], m["part_count"], {})
+        elif kind == "FileTransferPart" and m["transfer_uuid"] in self._transfers:
+            name, count, parts = self._transfers[m["transfer_uuid"]]
+            parts[m["part_index"]] = bytes(m["content"])
+            if len(parts) == count:
+                self.downloads[name] = b"".join(parts[i] for i in range(count))
+                del self._transfers[m["transfer_uuid"]]
+        elif kind == "LocalStorageSetItemMessage":
+            self.storage[m["key"]] = m["value"]
+        elif kind == "LocalStorageRemoveItemMessage":
+            self.storage.pop(m["key"], None)
+        elif kind == "LocalStorageGetItemRequestMessage":
+            self.send({"type": "LocalStorageGetItemResponseMessage", "value": self.storage.get(m["key"]),
+                       "error": None, "request_uuid": m["request_uuid"]})
 
     def wait(self, predicate: Callable[[], Any], timeout: float = 30.0, what: str = "condition") -> Any:
         deadline = time.monotonic() + timeout
@@ -156,6 +177,11 @@ class ViserClient:
     def click_button(self, label: str) -> None:
         self.send({"type": "GuiUpdateMessage", "uuid": self.find(label), "updates": {"value": True}})
 
+    def submit(self, label: str) -> None:
+        """Press Enter in the text input with this label: submits the form it sits in."""
+        form = self.gui[self.find(label)]["container"]
+        self.send({"type": "GuiFormSubmitMessage", "uuid": form})
+
     def trigger_command(self, label: str) -> None:
         uid = next(u for u, p in self.commands.items() if p.get("label") == label)
         self.send({"type": "CommandTriggerMessage", "uuid": uid})
@@ -165,7 +191,7 @@ class ViserClient:
         position, look_at, up = (np.asarray(v, dtype=np.float64) for v in (position, look_at, up))
         z = look_at - position
         z /= np.linalg.norm(z)
-        x = np.cross(z, -up)
+        x = np.cross(z, up)  # OpenCV camera axes: x right, y down, z forward
         x /= np.linalg.norm(x)
         y = np.cross(z, x)
         rot = np.stack([x, y, z], axis=1)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import re
 import shutil
+import tempfile
 
 import numpy as np
 import pytest
@@ -58,6 +59,13 @@ def front_point(client: ViserClient, studio: Studio, xy=(0.0, 0.0)) -> tuple[int
     return point, origin, direction
 
 
+def part_buttons(client: ViserClient) -> list[str]:
+    """Labels of the per-part buttons ("1 arm", ...), top to bottom."""
+    with client._cond:
+        rows = [c["props"] for c in client.gui.values() if c["type"] == "GuiButtonMessage" and re.match(r"\d+ ", c["props"]["label"])]
+    return [p["label"] for p in sorted(rows, key=lambda p: p["order"])]
+
+
 def changed(client: ViserClient, before: np.ndarray) -> bool:
     now = client.colors()
     return now.shape != before.shape or not np.array_equal(now, before)
@@ -72,7 +80,7 @@ def test_load_shows_the_scan_centered_and_colored_by_its_labels(studio):
     colors = c.colors()
     assert len(np.unique(colors, axis=0)) >= 4  # part colors, not one flat color
     assert "arm" in c.texts() and "wheel" in c.texts()  # the legend
-    assert c.props("Active part")["options"][0] == "1 arm"
+    assert part_buttons(c)[0] == "1 arm"
     # Load another scan through the dropdown.
     kettle = next(o for o in c.props("Scan")["options"] if o.startswith("Kettle_0"))
     c.set_value("Scan", kettle)
@@ -100,7 +108,7 @@ def test_parts_text_and_category_suggestions_are_remembered(studio):
     assert json.loads((studio.project.folder / "project.json").read_text())["categories"]["Chair"][-1] == "headrest"
     s = session_of(studio, c)
     assert s.parts[0] == "back" and (s.sem >= 0).any()  # labels followed their names
-    assert c.props("Active part")["options"][5] == "6 headrest"
+    c.wait(lambda: part_buttons(c)[5:] == ["6 headrest"], 5, "the headrest button")
     c.close()
 
 
@@ -110,15 +118,15 @@ def test_click_assigns_ctrl_click_erases_undo_redo(studio):
     point, origin, direction = front_point(c, studio)
     sp = s.superpoint_at(point)
     members = s.points_of([sp])
-    c.set_value("Active part", "4 seat")
-    c.wait(lambda: "font-weight:700" in c.texts() and "4. seat" in c.texts(), 5, "active part")
+    c.click_button("4 seat")
+    c.wait(lambda: next(iter(studio.views.values())).active_part == 3, 5, "active part")
     before = c.colors()
-    c.set_value("Active part", "5 wheel")
+    c.click_button("5 wheel")
     c.wait(lambda: studio.views and next(iter(studio.views.values())).active_part == 4, 5, "active part set")
     c.click_scene(origin, direction)
     c.wait(lambda: (s.sem[members] == 4).all(), 10, "assignment")
     c.wait(lambda: changed(c, before), 10, "recolor")
-    assert not c.props("Undo")["disabled"]
+    c.wait(lambda: not c.props("Undo")["disabled"], 5, "undo enabled")  # the panel thread follows the recolor
     after_assign = c.colors()
     c.click_scene(origin, direction, modifier="cmd/ctrl")
     c.wait(lambda: (s.sem[members] == -1).all(), 10, "erase")
@@ -141,7 +149,7 @@ def test_hotkeys_choose_the_active_part(studio):
 def test_shift_rectangle_assigns_every_visible_superpoint_inside(studio):
     c = connect(studio)
     s = session_of(studio, c)
-    c.set_value("Active part", "2 back")
+    c.click_button("2 back")
     c.camera((0.0, 0.0, 2.5), (0.0, 0.0, 0.0))
     c.wait(lambda: np.allclose(next(iter(studio.views.values())).client.camera.position, (0, 0, 2.5)), 5, "camera")
     before = (s.sem == 1).sum()
@@ -231,6 +239,9 @@ def test_propose_push_and_export(studio):
     c.wait(lambda: "Wrote" in c.texts(), 60, "the export")
     out = studio.project.folder / "exports"
     names = {p.name for p in out.iterdir()}
+    assert f"Wrote {len(names)} files" in c.texts()  # every file, the view images too
+    c.wait(lambda: any(n.get("title") == "Exported" and n.get("body", "").startswith(f"{len(names)} files") for n in c.notifications),
+           5, "the export's notification (seen wherever the panel is scrolled)")
     assert {"Chair_0_label.npy", "Chair_0.ply", "Chair_0_labels.json", "Chair_0_boxes.json"} <= names
     label = np.load(out / "Chair_0_label.npy", allow_pickle=True).item()
     assert (label["semantic_seg"] == s.segmentation().sem).all()
@@ -243,6 +254,8 @@ def test_bad_upload_notifies_and_changes_nothing(studio):
     points = c.points()
     c.upload("Upload scan", "junk.ply", b"\x00\x01 not a ply at all" * 50)
     c.wait(lambda: any(n.get("title") == "Cannot do that" and "junk.ply" in n.get("body", "") for n in c.notifications), 10, "error")
+    body = next(n["body"] for n in c.notifications if "junk.ply" in n.get("body", ""))
+    assert body.startswith("upload junk.ply:") and tempfile.gettempdir() not in body  # the user's name, no temp path
     studio.upload_limit = 1000
     c.upload("Upload scan", "big.xyz", b"0 0 0\n" * 400)
     c.wait(lambda: any("limit" in n.get("body", "") for n in c.notifications), 10, "size error")
@@ -259,6 +272,9 @@ def test_good_upload_is_added_and_loaded(studio):
     c.upload("Upload scan", "blob.xyz", text)
     c.wait(lambda: "blob.xyz" in c.texts() and re.search(r"\d+ superpoints", c.texts()), 60, "the uploaded scan")
     assert (studio.project.scans_dir / "blob.xyz").exists() and len(c.points()) == 500
+    c.wait(lambda: c.value("Scan") == "blob.xyz (new)", 5, "the uploaded scan selected in the list")
+    c.click_button("Load scan")  # Load now loads what the list shows: the upload, not the previous scan
+    c.wait(lambda: next(iter(studio.views.values())).key == "blob.xyz" and len(c.points()) == 500, 10, "blob again")
     c.close()
 
 
@@ -270,25 +286,75 @@ def test_two_tabs_share_one_session(studio):
     a.click_scene(origin, direction, modifier="cmd/ctrl")
     b.wait(lambda: changed(b, before_b), 10, "the other tab's recolor")
     assert (s.sem[s.points_of([s.superpoint_at(point)])] == -1).all()
+    a.set_value("Parts", "back, seat, leg, arm, wheel")
+    a.click_button("Set parts")
+    b.wait(lambda: part_buttons(b)[:2] == ["1 back", "2 seat"], 10, "the other tab's part buttons")
     a.close()
     b.close()
 
 
-def test_review_colors_errors_and_lists_ious(studio, tmp_path):
+def test_review_colors_errors_and_lists_ious(studio):
     c = connect(studio)
+    view = next(iter(studio.views.values()))
     scan = session_of(studio, c).scan
     pred = scan.sem.copy()
     legs = pred == scan.parts.index("leg")
     pred[legs] = scan.parts.index("seat")
-    np.save(tmp_path / "pred.npy", pred)
-    c.set_value("Prediction file", str(tmp_path / "pred.npy"))
+    (studio.project.folder / "predictions").mkdir()
+    np.save(studio.project.folder / "predictions" / "pred.npy", pred)
+    c.wait(lambda: "predictions/pred.npy" in c.props("Prediction")["options"], 10, "the prediction listed")
+    before_colors, before_camera = c.colors(), view.client.camera.position.copy()
+    c.set_value("Prediction", "predictions/pred.npy")
     c.click_button("Review against ground truth")
-    c.wait(lambda: "| leg | 0.000 |" in c.texts(), 10, "the IoU table")
+    c.wait(lambda: "| leg | 0.0 |" in c.texts(), 10, "the IoU table")
     colors = c.colors()
     assert len(np.unique(colors[legs], axis=0)) == 1 and not np.array_equal(colors[legs][0], colors[~legs][0])
     c.click_button("Jump to worst part")
     c.wait(lambda: len(c.points()) == legs.sum(), 10, "the worst part isolated")
+    c.wait(lambda: not np.allclose(view.client.camera.position, before_camera), 5, "the camera on the worst part")
+    on_worst = view.client.camera.position.copy()
+    c.click_button("Show all")
+    c.wait(lambda: len(c.points()) == POINTS and not np.allclose(view.client.camera.position, on_worst)
+           and _inside_free_canvas(view, scan.xyz, 800, 800), 5, "show all refits the whole chair")
+    c.click_button("Jump to worst part")
+    c.wait(lambda: len(c.points()) == legs.sum(), 10, "the worst part again")
+    c.click_button("Leave review")
+    c.wait(lambda: len(c.points()) == POINTS and np.array_equal(c.colors(), before_colors), 10, "the coloring back")
+    assert np.allclose(view.client.camera.position, before_camera)
+    c.wait(lambda: "| leg |" not in c.texts() and c.props("Leave review")["disabled"], 5, "the review panel cleared")
     c.close()
+
+
+def test_review_of_the_labels_being_edited_and_of_an_upload(studio):
+    c = connect(studio)
+    s = session_of(studio, c)
+    scan = s.scan
+    seat = scan.parts.index("seat")
+    s.erase(np.unique(s.superpoints.labels[scan.sem == seat]))  # the seat's labels gone from the edit
+    c.set_value("Prediction", "(labels being edited)")
+    c.click_button("Review against ground truth")
+    c.wait(lambda: "| seat | 0.0 |" in c.texts() and "the labels being edited" in c.texts(), 10, "the edited labels' review")
+    c.set_value("Color by", "instance")  # a coloring leaves the review
+    c.wait(lambda: "| seat |" not in c.texts(), 5, "left by the color choice")
+    c.upload("Upload a prediction", "mine.npy", _npy_bytes(scan.sem))
+    c.wait(lambda: "| seat | 100.0 |" in c.texts() and "upload mine.npy" in c.texts(), 10, "the upload's review")
+    outside = studio.project.folder.parent / "outside.npy"  # a crafted client's value, not an option
+    np.save(outside, scan.sem)
+    c.set_value("Prediction", "../outside.npy")
+    c.click_button("Review against ground truth")
+    c.wait(lambda: any(n.get("body", "").startswith("../outside.npy: no such file in the project") for n in c.notifications), 10, "refused")
+    c.upload("Upload a prediction", "short.npy", _npy_bytes(scan.sem[:10]))
+    c.wait(lambda: any(n.get("body", "").startswith("upload short.npy: 10 labels") for n in c.notifications), 10, "the error")
+    assert not any(tempfile.gettempdir() in n.get("body", "") for n in c.notifications)
+    c.close()
+
+
+def _npy_bytes(array) -> bytes:
+    import io
+
+    buffer = io.BytesIO()
+    np.save(buffer, array)
+    return buffer.getvalue()
 
 
 def test_edits_survive_a_server_restart(demo_template, tmp_path):
@@ -331,9 +397,235 @@ def test_review_of_a_pickled_object_file_runs_nothing(studio, tmp_path):
     marker = tmp_path / "ran.txt"
     evil = np.empty(1, dtype=object)
     evil[0] = _Evil(marker)
-    np.save(tmp_path / "evil.npy", evil, allow_pickle=True)
-    c.set_value("Prediction file", str(tmp_path / "evil.npy"))
+    buffer = __import__("io").BytesIO()
+    np.save(buffer, evil, allow_pickle=True)
+    proof = np.empty(1, dtype=object)
+    proof[0] = _Evil(tmp_path / "proof.txt")
+    np.save(tmp_path / "proof.npy", proof, allow_pickle=True)
+    np.load(tmp_path / "proof.npy", allow_pickle=True)  # what Review did before: it runs the code
+    assert (tmp_path / "proof.txt").exists()
+    c.upload("Upload a prediction", "evil.npy", buffer.getvalue())
+    c.wait(lambda: any(n.get("title") == "Cannot do that" and "upload evil.npy" in n.get("body", "") for n in c.notifications), 10, "error")
+    (studio.project.folder / "predictions").mkdir()
+    (studio.project.folder / "predictions" / "evil.npy").write_bytes(buffer.getvalue())
+    c.wait(lambda: "predictions/evil.npy" in c.props("Prediction")["options"], 10, "the file listed")
+    c.set_value("Prediction", "predictions/evil.npy")
     c.click_button("Review against ground truth")
-    c.wait(lambda: any(n.get("title") == "Cannot do that" and "evil.npy" in n.get("body", "") for n in c.notifications), 10, "error")
+    c.wait(lambda: any("predictions/evil.npy" in n.get("body", "") for n in c.notifications), 10, "error")
     assert not marker.exists()
+    c.close()
+
+
+def _inside_free_canvas(view, xyz, width, height) -> bool:
+    from app.camera import PANEL_PAD_PX, PANEL_PX, projected_extent
+
+    lo, hi = projected_extent(view.client.camera, xyz)
+    right = width if width < 576 else width - PANEL_PX - 2 * PANEL_PAD_PX
+    return bool((lo >= 0).all() and hi[0] <= right and hi[1] <= height)
+
+
+@pytest.mark.parametrize("size", [(1400, 900), (900, 1000), (500, 800)])
+def test_load_fits_the_scan_beside_the_panel(studio, size):
+    width, height = size
+    c = ViserClient(studio.port)
+    c.camera((0.1, 0.1, 0.4), (0, 0, 0), width=width, height=height)  # too close: the chair overflows
+    ready(c)
+    view = next(iter(studio.views.values()))
+    xyz = view.info.scan.xyz
+    c.wait(lambda: _inside_free_canvas(view, xyz, width, height), 10, "the fitted camera")
+    # not a tiny speck either: the sphere takes most of the free canvas's smaller side
+    lo, hi = __import__("app.camera", fromlist=["projected_extent"]).projected_extent(view.client.camera, xyz)
+    free = width if width < 576 else width - 414
+    assert (hi - lo).max() > 0.5 * min(free, height)
+    c.close()
+
+
+def test_fit_view_button_key_and_show_all_reframe(studio):
+    c = connect(studio)
+    view = next(iter(studio.views.values()))
+    xyz = view.info.scan.xyz
+    c.camera((0.05, 0.05, 0.3), (0, 0, 0))
+    c.wait(lambda: np.allclose(view.client.camera.position, (0.05, 0.05, 0.3)), 5, "the moved camera")
+    assert not _inside_free_canvas(view, xyz, 800, 800)
+    c.trigger_command("Fit view")  # the F key
+    c.wait(lambda: _inside_free_canvas(view, xyz, 800, 800), 5, "fit by key")
+    c.camera((0.05, 0.05, 0.3), (0, 0, 0))
+    c.wait(lambda: np.allclose(view.client.camera.position, (0.05, 0.05, 0.3)), 5, "the moved camera")
+    c.click_button("Fit view")
+    c.wait(lambda: _inside_free_canvas(view, xyz, 800, 800), 5, "fit by button")
+    s = session_of(studio, c)
+    c.set_value("Part", "seat")
+    c.click_button("Isolate part")
+    c.wait(lambda: len(c.points()) == (s.sem == s.parts.index("seat")).sum(), 5, "isolate")
+    c.camera((0.05, 0.05, 0.3), (0, 0, 0))
+    c.wait(lambda: np.allclose(view.client.camera.position, (0.05, 0.05, 0.3)), 5, "the moved camera")
+    c.click_button("Show all")
+    c.wait(lambda: len(c.points()) == POINTS and _inside_free_canvas(view, xyz, 800, 800), 5, "show all refits")
+    c.close()
+
+
+def test_typed_parts_apply_on_enter(studio):
+    c = connect(studio)
+    s = session_of(studio, c)
+    c.set_value("Parts", "seat, back, leg, arm, wheel")
+    c.wait(lambda: "Press Enter" in c.texts(), 5, "the pending hint")
+    c.submit("Parts")  # Enter, no Set parts
+    c.wait(lambda: s.parts == ("seat", "back", "leg", "arm", "wheel"), 10, "the typed parts")
+    c.wait(lambda: "Press Enter" not in c.texts() and part_buttons(c)[0] == "1 seat", 5, "applied")
+    c.close()
+
+
+def test_active_part_button_is_highlighted(studio):
+    from pipeline import palette
+
+    c = connect(studio)
+    c.click_button("4 seat")
+    c.wait(lambda: next(iter(studio.views.values())).active_part == 3, 5, "active part")
+
+    def highlighted():
+        return [label for label in part_buttons(c) if c.props(label)["color"] != "gray"]
+
+    c.wait(lambda: highlighted() == ["4 seat"], 5, "only the active button highlighted")
+    assert tuple(c.props("4 seat")["color"]) == tuple(int(v) for v in palette.part_color(3))
+    assert c.props("4 seat")["_icon_html"] and not c.props("1 arm")["_icon_html"]
+    c.trigger_command("Active part 2")
+    c.wait(lambda: highlighted() == ["2 back"], 5, "the hotkey's part highlighted")
+    c.close()
+
+
+def test_switching_scans_clears_the_previous_scans_lines(studio):
+    c = connect(studio)
+    c.click_button("Propose")
+    c.wait(lambda: "Proposed" in c.texts(), 120, "the proposal")
+    c.click_button("Review against ground truth")  # the labels being edited
+    c.wait(lambda: "| leg |" in c.texts(), 10, "the IoU table")
+    kettle = next(o for o in c.props("Scan")["options"] if o.startswith("Kettle_0"))
+    c.set_value("Scan", kettle)
+    c.click_button("Load scan")
+    c.wait(lambda: "Kettle_0.npz" in c.texts() and re.search(r"\d+ superpoints", c.texts()), 60, "the kettle")
+    assert "Proposed" not in c.texts() and "| leg |" not in c.texts()
+    assert c.props("Jump to worst part")["disabled"] and c.props("Leave review")["disabled"]
+    view = next(iter(studio.views.values()))
+    assert view.mode == "part" and view.review is None  # the kettle in part colors, not review colors
+    c.close()
+
+
+def test_reload_opens_the_scan_the_tab_was_on(studio):
+    c = connect(studio)
+    kettle = next(o for o in c.props("Scan")["options"] if o.startswith("Kettle_0"))
+    c.set_value("Scan", kettle)
+    c.click_button("Load scan")
+    c.wait(lambda: "Kettle_0.npz" in c.texts() and re.search(r"\d+ superpoints", c.texts()), 60, "the kettle")
+    storage = c.storage
+    c.close()
+    again = ViserClient(studio.port, storage=storage)  # the same browser, reloaded
+    again.camera((1.2, 0.8, 1.7), (0, 0, 0))  # viser connects a tab once it reports its camera
+    ready(again)
+    assert again.value("Scan").startswith("Kettle_0.npz") and "Kettle_0.npz" in again.texts()
+    other = connect(studio)  # another browser starts at the first scan
+    assert other.value("Scan").startswith("Chair_0.npz")
+    again.close()
+    other.close()
+
+
+def test_a_scan_edited_after_its_push_is_no_longer_pushed(studio):
+    c = connect(studio)
+    c.click_button("Push to store")
+    c.wait(lambda: c.value("Scan") == "Chair_0.npz (pushed)", 20, "pushed")
+    point, origin, direction = front_point(c, studio)
+    c.click_scene(origin, direction, modifier="cmd/ctrl")
+    c.wait(lambda: c.value("Scan") == "Chair_0.npz (edited)", 10, "edited after the push")
+    c.click_button("Push to store")
+    c.wait(lambda: c.value("Scan") == "Chair_0.npz (pushed)", 20, "pushed again")
+    c.close()
+
+
+def test_pushed_status_survives_a_restart(demo_template, tmp_path):
+    folder = tmp_path / "project"
+    shutil.copytree(demo_template, folder)
+    app = Studio(folder, port=0, detector="simulated", start_worker=False).start()
+    c = connect(app)
+    s = session_of(app, c)
+    s.erase([s.superpoint_at(0)])  # edited, autosaved
+    c.click_button("Push to store")
+    c.wait(lambda: c.value("Scan") == "Chair_0.npz (pushed)", 20, "pushed")
+    c.close()
+    app.stop()
+    again = Studio(folder, port=0, detector="simulated", start_worker=False).start()
+    try:
+        c = connect(again)
+        assert c.value("Scan") == "Chair_0.npz (pushed)"
+        c.close()
+    finally:
+        again.stop()
+
+
+def test_download_sends_the_scans_labels_to_the_browser(studio):
+    import io
+    import zipfile
+
+    from pipeline.formats import read_label_npy
+
+    c = connect(studio)
+    s = session_of(studio, c)
+    s.erase([s.superpoint_at(0)])  # the working labels, not the file's
+    c.click_button("Download this scan")
+    c.wait(lambda: "Chair_0_label.npy" in c.downloads, 20, "the label.npy download")
+    path = studio.project.folder / "got_label.npy"
+    path.write_bytes(c.downloads["Chair_0_label.npy"])
+    assert (read_label_npy(path)["semantic_seg"] == s.segmentation().sem).all()
+    c.wait(lambda: "Sent **Chair_0_label.npy**" in c.texts(), 5, "the message")
+    c.set_value("Format", "ply")
+    c.click_button("Download whole project (zip)")
+    name = "project_ply.zip"
+    c.wait(lambda: name in c.downloads, 60, "the project zip")
+    names = zipfile.ZipFile(io.BytesIO(c.downloads[name])).namelist()
+    assert sorted(names) == sorted(f"{k.rsplit('.', 1)[0]}.ply" for k in studio.scan_keys())
+    c.wait(lambda: f"({len(names)} files inside)" in c.texts(), 5, "the count")
+    c.close()
+
+
+def _write_npz_scan(path, scan, xyz) -> None:
+    from pipeline.atomic import atomic_write_bytes
+    from pipeline.demo import npz_bytes
+
+    atomic_write_bytes(path, npz_bytes(xyz=xyz.astype(np.float32), rgb=scan.rgb, normal=scan.normal, sem=scan.sem, ins=scan.ins))
+    atomic_write_bytes(path.with_suffix(".json"), json.dumps({"category": "Chair", "parts": list(scan.parts)}).encode())
+
+
+F16 = 2e-3  # viser sends point positions as float16
+
+
+def test_up_axis_and_quarter_turns(studio, tmp_path):
+    from pipeline.demo import generate
+    from pipeline.formats import load_scan
+    from pipeline.orientation import rotate90, up_rotation
+    from pipeline.project import Project
+
+    chair = generate("Chair", seed=3, points=POINTS)
+    _write_npz_scan(tmp_path / "upright.npz", chair, chair.xyz)
+    upright = load_scan(tmp_path / "upright.npz")
+    # The same chair as a z-up scanner writes it: (x, y, z) y-up is (x, -z, y) z-up.
+    zup = studio.project.scans_dir / "zup.npz"
+    _write_npz_scan(zup, chair, chair.xyz.astype(np.float64) @ up_rotation("z"))
+    c = connect(studio)
+    view = next(iter(studio.views.values()))
+    studio.controller.emit_all("scans")  # the file was copied into scans/ by hand
+    c.wait(lambda: any(o.startswith("zup.npz") for o in c.props("Scan")["options"]), 5, "the z-up scan listed")
+    c.set_value("Scan", "zup.npz (new)")
+    c.click_button("Load scan")
+    c.wait(lambda: view.key == "zup.npz" and view.session is not None, 60, "the z-up scan")
+    lying = c.points()
+    assert not np.allclose(lying, upright.xyz, atol=F16)  # on its side
+    c.set_value("Up axis", "z")
+    c.wait(lambda: np.allclose(c.points(), upright.xyz, atol=F16), 10, "the same points, in the same order, upright")
+    assert np.allclose(Project.open(studio.project.folder).scan_rotation("zup.npz"), up_rotation("z"))
+    labels = view.session.sem.copy()
+    before = c.points()
+    c.set_value("Turn 90°", "Y")  # the Y button of the group
+    c.wait(lambda: np.allclose(c.points(), before @ rotate90("y").T, atol=2 * F16), 10, "the quarter turn")
+    c.wait(lambda: c.value("Up axis") == "turned", 5, "no single up axis now")
+    assert np.array_equal(view.session.sem, labels)  # labels are per point: a turn keeps them
+    # exports go back to the file's own coordinates
+    assert np.allclose(view.session.labeled_scan().original_xyz(), load_scan(zup).original_xyz(), atol=1e-4)
     c.close()
