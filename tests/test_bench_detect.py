@@ -31,7 +31,7 @@ def test_bench_detect_on_toy_configs_writes_measured_numbers(tmp_path, capsys):
     assert set(sizes["rows"]) == {"grounding-dino cpu", "owlv2 cpu"}
     for row in sizes["rows"].values():
         assert row["views"] == 2 and row["image_px"] == 96 and row["batch"] == 2
-        assert row["wall_s"] > 0 and row["peak_mib"] >= row["held_mib"] > 0 and row["parameters_m"] > 0
+        assert row["wall_s"] > 0 and row["peak_mib"] >= row["held_mib"] > 0 and row["parameters_m"] > 0 and row["weights_mib"] >= 0
 
 
 def test_cuda_request_without_cuda_is_one_clear_line(tmp_path, capsys):

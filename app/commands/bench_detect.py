@@ -12,7 +12,8 @@ process), since other load on a shared machine disturbs the wall clock.
 architecture sizes (pipeline.detectors.tiny) with RANDOM weights, run through the real detect code
 on --views views of a demo scan at --image px, on the CPU and on CUDA when present. A speed and
 memory figure only, never a quality one. `--size toy` uses the few-layer test configs at the view size (quick).
-Peak memory: the process's peak resident set during the timed call (CPU; reset before it), or
+Peak memory: the process's peak resident set during the timed call (CPU; reset before it, so it
+includes what the process already holds: torch, the weights, the warm-up's allocator cache), or
 torch's peak allocated CUDA memory. `--checkpoint SPEC` times real detector checkpoints too.
 """
 
@@ -125,7 +126,8 @@ def peak_reset(device) -> None:
 
 
 def peak_mib(device) -> tuple[float, float]:
-    """(peak MiB during the call, MiB held before it: weights and buffers)."""
+    """(peak MiB since the last reset, MiB held now). Before the call, held = the process, the weights
+    and the warm-up's allocator cache (CPU), or the allocated tensors (CUDA)."""
     import resource
 
     import torch
@@ -209,18 +211,21 @@ def bench_sizes(args: argparse.Namespace) -> dict:
                 for suffix, det in variants:
                     det.detect(one, parts)  # warm-up on one view: lazy init, allocator, kernels
                     peak_reset(device)
+                    held = peak_mib(device)[1]
                     wall, cpu, found = clock(lambda d=det: d.detect(scene, parts), args.repeat)
-                    peak, held = peak_mib(device)
+                    peak = peak_mib(device)[0]
+                    weights = params * (2 if device.type == "cuda" else 4) / 2**20  # float16 on CUDA, as hf loads
                     label = f"{kind}{suffix} {device_name}"
                     results[label] = {
                         "model": names[kind], "size": args.size, "device": device_name, "parameters_m": round(params / 1e6, 1),
                         "views": scene.views.k, "image_px": args.image, "batch": args.batch, "wall_s": round(wall, 3),
                         "cpu_s": round(cpu, 3), "per_view_s": round(wall / scene.views.k, 3), "peak_mib": round(peak), "held_mib": round(held),
+                        "weights_mib": round(weights),
                         "boxes": found.m,
                     }
                     print(
                         f"  {label:<30} {names[kind]:<38} {params / 1e6:6.1f} M params  {wall:8.2f} s wall {cpu:8.2f} s cpu "
-                        f"({wall / scene.views.k:.2f} s/view)  peak {peak:7.0f} MiB (held before: {held:.0f})",
+                        f"({wall / scene.views.k:.2f} s/view)  peak {peak:7.0f} MiB (weights {weights:.0f}, resident before {held:.0f})",
                         flush=True,
                     )
                 del detector, variants
