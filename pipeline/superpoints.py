@@ -15,6 +15,7 @@ constant region, so the official features alone leave them in one superpoint (pu
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from scipy import sparse
@@ -33,6 +34,15 @@ THREADS = 1
 # scan (1.48 s vs 2.50 s, measured on the loaded 2-core machine) for the same purity (0.9941 vs
 # 0.9951 over 10 fused shapes) and superpoint count.
 CP_OPTIONS = {"kmpp_init_num": 1, "split_iter_num": 1, "cp_dif_tol": 1e-2}
+# Cut pursuit costs about N^1.5 (1.1 s at 100k points, 23 s at 800k): larger scans are cut on a
+# voxel subsample of CUT_POINTS points, and the other points join a superpoint of their ASSIGN_K
+# nearest sampled points (measured: see compute_superpoints and `partslip bench superpoints`).
+CUT_POINTS = 100_000
+ASSIGN_K = 4
+ASSIGN_CHUNK = 65_536
+# kNN queries on 2 threads: each query point's answer is computed alone, so the result is the
+# same on any number of threads (unlike cut pursuit's).
+KNN_WORKERS = 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,7 +67,7 @@ def knn_edges(xyz: np.ndarray, k: int = 10) -> np.ndarray:
     k = min(k, n - 1)
     if k < 1:
         return np.zeros((0, 2), np.int64)
-    _, nbr = cKDTree(xyz).query(xyz, k=k + 1, workers=THREADS)
+    _, nbr = cKDTree(xyz).query(xyz, k=k + 1, workers=KNN_WORKERS)
     src = np.repeat(np.arange(n, dtype=np.int64), k + 1)
     dst = nbr.reshape(-1).astype(np.int64)
     keep = src != dst  # drops self (duplicate points may push self out of column 0)
@@ -80,20 +90,58 @@ def edge_weights(xyz: np.ndarray, features: np.ndarray, edges: np.ndarray) -> np
 
 
 def compute_superpoints(
-    scan: Scan, reg: float = 0.05, k: int = 10, min_size: int = 10, position_weight: float = POSITION_WEIGHT
+    scan: Scan,
+    reg: float = 0.05,
+    k: int = 10,
+    min_size: int = 10,
+    position_weight: float = POSITION_WEIGHT,
+    max_points: int = CUT_POINTS,
+    progress: Callable[[float, str], None] | None = None,
 ) -> Superpoints:
-    """PartSLIP superpoints (official settings plus the position term): deterministic for a scan."""
-    from pycut_pursuit.cp_d0_dist import cp_d0_dist
+    """PartSLIP superpoints (official settings plus the position term): deterministic for a scan.
 
+    Scans of more than `max_points` points are cut on a voxel subsample of about that many points
+    and every point then joins the best-fitting superpoint among its nearest sampled points
+    (`assign_to_samples`), so the cost grows linearly with the scan instead of as N^1.5.
+    `progress(fraction, text)` hears of each stage (the app's progress bar).
+    """
+    report = progress or (lambda fraction, text: None)
     n = scan.n
     if n == 0:
         return Superpoints(np.zeros(0, np.int32), np.zeros((0, 2), np.int32))
-    edges = knn_edges(scan.xyz, k)
     features = point_features(scan)
-    if edges.shape[0] == 0:
-        return Superpoints(np.zeros(n, np.int32), np.zeros((0, 2), np.int32))
-    weights = edge_weights(scan.xyz, features, edges)
     values = np.hstack([features, position_weight * scan.xyz]) if position_weight else features
+    if n <= max_points:
+        report(0.0, f"superpoints of {n:,} points")
+        labels, edges = cut(scan.xyz, features, values, reg, k, min_size)
+        report(1.0, "superpoints done")
+        return Superpoints(labels, adjacency(labels, edges) if edges.size else np.zeros((0, 2), np.int32))
+    report(0.0, f"sampling {max_points:,} of {n:,} points")
+    sample = voxel_sample(scan.xyz, max_points)
+    report(0.1, f"superpoints of {sample.size:,} sampled points")
+    sub_labels, sub_edges = cut(scan.xyz[sample], features[sample], values[sample], reg, k, min_size)
+    report(0.6, f"assigning {n:,} points to superpoints")
+    labels = assign_to_samples(scan.xyz, values, sample, sub_labels)
+    report(1.0, "superpoints done")
+    # ids in order of each superpoint's first point of the whole scan; the adjacency is the
+    # subsample graph's (a boundary between two superpoints is sampled on both sides)
+    order = _relabel(labels)
+    rank = np.zeros(int(sub_labels.max()) + 1, np.int32)
+    rank[labels] = order
+    return Superpoints(order, _sorted_pairs(rank[adjacency(sub_labels, sub_edges)], int(order.max()) + 1))
+
+
+def cut(
+    xyz: np.ndarray, features: np.ndarray, values: np.ndarray, reg: float, k: int, min_size: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cut pursuit on the kNN graph of `xyz`, small pieces merged: (labels (N,) int32, edges (E, 2))."""
+    from pycut_pursuit.cp_d0_dist import cp_d0_dist
+
+    n = xyz.shape[0]
+    edges = knn_edges(xyz, k)
+    if edges.shape[0] == 0:
+        return np.zeros(n, np.int32), edges
+    weights = edge_weights(xyz, features, edges)
     first_edge = np.searchsorted(edges[:, 0], np.arange(n + 1)).astype(np.uint32)
     comp, _ = cp_d0_dist(
         values.shape[1],
@@ -105,8 +153,73 @@ def compute_superpoints(
         max_num_threads=THREADS,
         **CP_OPTIONS,
     )
-    labels = merge_small(comp.astype(np.int64), edges, weights, min_size)
-    return Superpoints(labels, adjacency(labels, edges))
+    return merge_small(comp.astype(np.int64), edges, weights, min_size), edges
+
+
+def voxel_sample(xyz: np.ndarray, target: int) -> np.ndarray:
+    """Sorted indices of one point per occupied voxel, at most `target` of them (and near it).
+
+    The voxel size is fitted to the target (a surface's occupied voxels grow as 1/size^2); the
+    point kept in a voxel is its lowest-indexed one, so the sample depends on the scan alone.
+    """
+    n = xyz.shape[0]
+    if n <= target:
+        return np.arange(n)
+    lo = xyz.min(axis=0)
+    extent = float((xyz.max(axis=0) - lo).max()) or 1.0
+    size = extent / np.sqrt(target)
+    best = None
+    for _ in range(8):
+        cell = np.floor((xyz - lo) / size).astype(np.int64)
+        dims = cell.max(axis=0) + 1
+        key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+        order = np.argsort(key, kind="stable")
+        sorted_key = key[order]
+        first = order[np.r_[True, sorted_key[1:] != sorted_key[:-1]]]
+        if first.size <= target:
+            best = first
+            if first.size >= 0.9 * target:
+                break
+            size *= max(np.sqrt(first.size / target), 0.8)
+        else:
+            size *= max(np.sqrt(first.size / target), 1.02)
+    if best is None:  # did not get under the target (e.g. a line of points): thin evenly
+        best = np.linspace(0, n - 1, target).astype(np.int64)
+    return np.sort(best)
+
+
+def assign_to_samples(
+    xyz: np.ndarray, values: np.ndarray, sample: np.ndarray, sample_labels: np.ndarray, k: int = ASSIGN_K
+) -> np.ndarray:
+    """(N,) int32 labels: each point joins the superpoint, among those of its `k` nearest sampled
+    points, whose mean value (normal, color, position: what cut pursuit fitted) is nearest its own.
+
+    Nearest-sample alone would cut straight through a sampled voxel at a color or crease
+    boundary; the fit decides there, while the k nearest samples keep every choice local.
+    A sampled point is its own nearest sample and keeps its label.
+    """
+    count = int(sample_labels.max()) + 1
+    sums = np.zeros((count, values.shape[1]), np.float64)
+    np.add.at(sums, sample_labels, values[sample])
+    means = (sums / np.bincount(sample_labels, minlength=count)[:, None]).astype(np.float32)
+    k = min(k, sample.size)
+    _, nbr = cKDTree(xyz[sample]).query(xyz, k=k, workers=KNN_WORKERS)
+    nbr = nbr.reshape(xyz.shape[0], k)
+    labels = np.empty(xyz.shape[0], np.int32)
+    for start in range(0, xyz.shape[0], ASSIGN_CHUNK):  # chunks bound the (chunk, k, D) temporary
+        stop = min(start + ASSIGN_CHUNK, xyz.shape[0])
+        cand = sample_labels[nbr[start:stop]]  # (c, k) candidate superpoints
+        miss = ((means[cand] - values[start:stop, None, :]) ** 2).sum(axis=2)
+        miss[:, 0] = np.where(sample[nbr[start:stop, 0]] == np.arange(start, stop), -1.0, miss[:, 0])
+        labels[start:stop] = cand[np.arange(stop - start), miss.argmin(axis=1)]
+    return labels
+
+
+def _sorted_pairs(pairs: np.ndarray, count: int) -> np.ndarray:
+    """Unordered pairs as sorted unique (u < v) rows, int32."""
+    u, v = np.minimum(pairs[:, 0], pairs[:, 1]).astype(np.int64), np.maximum(pairs[:, 0], pairs[:, 1]).astype(np.int64)
+    key = _sorted_unique(u * count + v)
+    return np.stack([key // max(count, 1), key % max(count, 1)], axis=1).astype(np.int32)
 
 
 def _relabel(labels: np.ndarray) -> np.ndarray:

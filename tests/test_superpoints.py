@@ -166,3 +166,69 @@ def test_position_term_bounds_superpoints_on_a_uniform_plane():
     assert compute_superpoints(scan, position_weight=0.0).count == 1
     fine, coarse = compute_superpoints(scan, reg=0.01).count, compute_superpoints(scan, reg=0.05).count
     assert fine > coarse > 1  # the granularity slider (reg) now has an effect
+
+
+# ---------------------------------------------------------------- large scans: cut on a subsample
+def _labels_digest(points: int, max_points: int) -> str:
+    """Superpoint labels and edges of a demo chair, as a hash (what a subprocess prints)."""
+    import hashlib
+
+    from pipeline.demo import generate
+
+    sp = compute_superpoints(generate("Chair", seed=1, points=points), max_points=max_points)
+    return hashlib.sha256(sp.labels.tobytes() + sp.edges.tobytes()).hexdigest()
+
+
+def test_subsampled_cut_reaches_every_point_and_keeps_boundaries():
+    scan, side = color_scan(jitter=0.004, seed=7)  # 1600 points, cut on about 500 of them
+    sp = compute_superpoints(scan, max_points=500)
+    assert_valid(sp, scan.n)
+    assert sp.count >= 2
+    assert purity(sp, side) == 1.0  # the color boundary is kept when points join sampled superpoints
+    # the adjacency is symmetric and unique, between existing superpoints
+    got = [tuple(e) for e in sp.edges.tolist()]
+    assert len(got) == len(set(got)) and all(u < v < sp.count for u, v in got) and got
+
+
+def test_voxel_sample_is_near_the_target_and_deterministic():
+    from pipeline.superpoints import voxel_sample
+
+    xyz = np.random.default_rng(0).random((20000, 3)).astype(np.float32)
+    xyz[:, 2] = 0.0  # a surface
+    a, b = voxel_sample(xyz, 3000), voxel_sample(xyz, 3000)
+    assert np.array_equal(a, b)
+    assert 0.6 * 3000 <= a.size <= 3000
+    assert np.all(np.diff(a) > 0)
+    assert voxel_sample(xyz[:100], 3000).tolist() == list(range(100))
+
+
+def test_sampled_points_keep_their_own_superpoint():
+    from pipeline.superpoints import assign_to_samples
+
+    rng = np.random.default_rng(3)
+    xyz = rng.random((500, 3)).astype(np.float32)
+    values = rng.random((500, 6)).astype(np.float32)
+    sample = np.sort(rng.choice(500, 60, replace=False))
+    sample_labels = rng.integers(0, 7, 60).astype(np.int32)
+    labels = assign_to_samples(xyz, values, sample, sample_labels)
+    assert labels.shape == (500,) and labels.dtype == np.int32
+    assert np.array_equal(labels[sample], sample_labels)
+    assert set(labels.tolist()) <= set(sample_labels.tolist())
+
+
+def test_partition_is_identical_across_runs_and_thread_counts(monkeypatch):
+    import os
+    import subprocess
+    import sys
+
+    import pipeline.superpoints as superpoints
+
+    here = _labels_digest(6000, 2000)
+    assert _labels_digest(6000, 2000) == here  # run to run
+    monkeypatch.setattr(superpoints, "KNN_WORKERS", 1)  # the kNN queries on one thread
+    assert _labels_digest(6000, 2000) == here
+    code = "from tests.test_superpoints import _labels_digest; print(_labels_digest(6000, 2000))"
+    for threads in ("1", "2"):
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": threads, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+        assert out.stdout.strip() == here, f"{threads} BLAS/OpenMP threads gave another partition"
