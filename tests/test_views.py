@@ -99,3 +99,34 @@ def test_radius_grows_for_sparse_clouds():
     dense /= np.linalg.norm(dense, axis=1, keepdims=True)
     assert default_radius(dense[:2000]) > 2 * default_radius(dense)
     assert 0.005 <= default_radius(dense) <= 0.05
+
+
+def test_index_maps_equal_a_brute_force_splat():
+    # Many points per pixel (the dense-scan case the center-pixel shortcut is for): the z-buffer
+    # must equal splatting every point's whole disc and keeping the nearest (then lowest index).
+    from pipeline.views import _disc_offsets, camera_pose, pixel_intrinsics
+
+    rng = np.random.default_rng(4)
+    xyz = rng.normal(size=(4000, 3)) * [0.4, 0.3, 0.2]
+    xyz[:200] = xyz[200:400]  # exact duplicates: ties go to the lower index
+    scan = _scan(xyz)
+    size, radius, angle = 48, 0.08, (20.0, 30.0)
+    views = render_views(scan, angles=[angle], size=size, radius=radius)
+    pose, intr = camera_pose(*angle, 2.2), pixel_intrinsics(size, 60.0)
+    cam = scan.xyz.astype(np.float32) @ pose[:3, :3].T.astype(np.float32) + pose[:3, 3].astype(np.float32)
+    u = np.floor(intr[0, 0] * cam[:, 0] / cam[:, 2] + intr[0, 2]).astype(int)
+    v = np.floor(intr[1, 1] * cam[:, 1] / cam[:, 2] + intr[1, 2]).astype(int)
+    order = np.lexsort((np.arange(scan.n), views_depth_order(cam[:, 2])))
+    expected = np.full((size, size), -1)
+    for i in order[::-1]:  # farthest first, so the nearest writes last
+        for dy, dx in _disc_offsets(radius * size / 2):
+            r, c = v[i] + dy, u[i] + dx
+            if 0 <= r < size and 0 <= c < size:
+                expected[r, c] = i
+    np.testing.assert_array_equal(views.index[0], expected)
+
+
+def views_depth_order(z: np.ndarray) -> np.ndarray:
+    """The renderer's quantized depth (nearer = smaller), so ties are broken the same way."""
+    z_near, z_far = 2.2 - 1.5, 2.2 + 1.5
+    return (np.clip((z - z_near) / (z_far - z_near), 0, 1) * (2**31 - 1)).astype(np.int64)
