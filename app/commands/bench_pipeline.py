@@ -3,7 +3,9 @@
 Boxes come from the simulated detector (an evaluation instrument spoiling the demo scan's own
 ground truth), so no model is needed and only the engine is timed. Issue 3 targets on the 2-core
 reference machine for 100k points, 10 views at 800x800, about 100 boxes: views 0.5 s,
-superpoints 1.5 s, lifting 0.3 s.
+superpoints 1.5 s, lifting 0.3 s. Issue 14 targets for 1M points: views 1.5 s, superpoints 5 s
+on one core (superpoints run on one thread: compare their CPU seconds on a loaded machine).
+Also prints the process's peak memory (the scan, 10 views and their uv arrays dominate it).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import json
 from pathlib import Path
 
 TARGETS = {"views": 0.5, "superpoints": 1.5, "lifting": 0.3}
+TARGETS_1M = {"views": 1.5, "superpoints": 5.0}  # issue 14, for scans of 1M points or more
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,6 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import resource
+
     import torch
 
     from pipeline.atomic import atomic_write_bytes
@@ -58,11 +63,15 @@ def run(args: argparse.Namespace) -> int:
     print(f"{scan.n:,} points ({args.category} seed {args.seed}), {views.k} views at {args.size}x{args.size}, "
           f"{superpoints.count} superpoints, {detections.m} boxes ({args.detector}); best of {args.repeat}, "
           f"{torch.get_num_threads()} torch threads")
+    targets = {**TARGETS, **TARGETS_1M} if scan.n >= 1_000_000 else TARGETS
     for stage, value in seconds.items():
-        verdict = "ok" if value <= TARGETS[stage] else "over"
-        print(f"  {stage:<12} {value:7.3f} s wall  {cpu[stage]:7.3f} s cpu   (target {TARGETS[stage]} s, {verdict})")
+        verdict = "ok" if value <= targets[stage] else "over"
+        print(f"  {stage:<12} {value:7.3f} s wall  {cpu[stage]:7.3f} s cpu   (target {targets[stage]} s, {verdict})")
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"  peak memory  {peak_mb:7.0f} MB")
     if args.json is not None:
         report = {"points": scan.n, "superpoints": superpoints.count, "boxes": detections.m,
-                  "stages": {k: round(v, 4) for k, v in seconds.items()}}
+                  "stages": {k: round(v, 4) for k, v in seconds.items()},
+                  "cpu": {k: round(v, 4) for k, v in cpu.items()}, "peak_rss_mb": round(peak_mb)}
         atomic_write_bytes(args.json, json.dumps(report, indent=1).encode())
     return 0
