@@ -17,6 +17,7 @@ module, never the reverse. Events, each called with the ClientView:
     status   view.status changed          store   the store changed (push, polling)
     scans    the project's scan list changed (upload, push)
     review   view.review_rows changed
+    progress view.progress changed (the scan's background preparation; from that thread)
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from app.state import ClientView, ScanInfo
 from app.tools import ToolActions
 from pipeline.errors import PartslipError, ScanError
 from pipeline.formats import load_scan, read_label_npy
+from pipeline.preparation import Preparation
 from pipeline.project import Project
 from pipeline.scan import Scan
 
@@ -55,14 +57,15 @@ class Controller(ToolActions):
         self.views: dict[int, ClientView] = {}
         self.registry = SessionRegistry(self._make_session)
         self._infos: dict[str, ScanInfo] = {}
-        self._scenes: dict[str, object] = {}
-        self._scene_locks: dict[str, threading.Lock] = {}
+        self._preparations: dict[str, Preparation] = {}
         self._detector = None
         self._store_handle = None
         self._lock = threading.RLock()
 
     def close(self) -> None:
         self.registry.flush()
+        for prep in list(self._preparations.values()):
+            prep.wait(timeout=60)  # a thread killed inside torch at exit aborts the process
         if self._store_handle is not None:
             self._store_handle.close()
 
@@ -116,13 +119,11 @@ class Controller(ToolActions):
             return self._infos.setdefault(key, info)
 
     def _make_session(self, key: str) -> EditSession:
-        from pipeline.superpoints import compute_superpoints
-
         scan = self.info(key).scan
         parts = scan.parts or (self.project.parts(scan.category) if scan.category else None) or ()
         session = EditSession(
             scan,
-            compute_superpoints(scan, reg=DEFAULT_REG),
+            self.preparation(key).superpoints(),
             parts=parts,
             reg=DEFAULT_REG,
             autosave_path=self.project.autosave_dir / f"{key}.npz",
@@ -136,16 +137,23 @@ class Controller(ToolActions):
             if view.key == key and view.session is not None:
                 view.emit("edit")
 
-    def scene_for(self, key: str):
-        """pipeline.scene.prepare once per scan (views + superpoints), cached."""
-        from pipeline.scene import prepare
-
+    def preparation(self, key: str) -> Preparation:
+        """The scan's superpoints and views, computed once on a background thread (started by the
+        first call) that reports to the tabs showing it."""
         with self._lock:
-            gate = self._scene_locks.setdefault(key, threading.Lock())
-        with gate:
-            if key not in self._scenes:
-                self._scenes[key] = prepare(self.info(key).scan)
-            return self._scenes[key]
+            if key not in self._preparations:
+                self._preparations[key] = Preparation(self.info(key).scan, progress=lambda f, t: self._progress(key, f, t))
+            return self._preparations[key]
+
+    def _progress(self, key: str, fraction: float, text: str) -> None:
+        for view in list(self.views.values()):
+            if view.key == key:
+                view.progress = (fraction, text)
+                view.emit("progress")
+
+    def scene_for(self, key: str):
+        """The scan's pipeline.scene.Scene (views + superpoints at the default granularity)."""
+        return self.preparation(key).scene()
 
     def detector(self):
         from pipeline.detectors import load_detector
@@ -180,8 +188,29 @@ class Controller(ToolActions):
             if info.scan.category:
                 view.category = info.scan.category
         view.emit("scan")
-        self.set_status(view, f"**{key}**: {info.scan.n:,} points; computing superpoints...")
-        session = self.registry.get(key)
+        session = self.registry.loaded().get(key)
+        if session is not None:
+            self._attach(view, key, session)
+            return
+        prep = self.preparation(key)
+        view.progress = (prep.fraction, prep.text)
+        view.emit("progress")
+        self.set_status(view, f"**{key}**: {info.scan.n:,} points; preparing superpoints and views...")
+        threading.Thread(target=self._attach_when_ready, args=(view, key), name=f"attach {key}", daemon=True).start()
+
+    def _attach_when_ready(self, view: ClientView, key: str) -> None:
+        """Wait (off the GUI thread) for the scan's superpoints, then give the tab its session."""
+        try:
+            session = self.registry.get(key)
+        except Exception as exc:  # noqa: BLE001 - reported in the panel, never a dead thread
+            if not isinstance(exc, PartslipError):
+                log.exception("preparing %s failed", key)
+            self.set_status(view, f"**{key}**: cannot prepare the scan: {exc}")
+            return
+        self._attach(view, key, session)
+
+    def _attach(self, view: ClientView, key: str, session: EditSession) -> None:
+        info = self.info(key)
         with view.lock:
             if view.key != key:
                 return

@@ -23,6 +23,7 @@ from app.colors import view_colors
 from app.controller import UPLOAD_LIMIT_BYTES, ClientView, Controller
 from app.panels import build_all, guard
 from app.picking import Camera
+from pipeline.draw import DRAW_POINTS, draw_set
 
 log = logging.getLogger("partslip.app")
 STATUS_PERIOD_S = 2.0
@@ -132,7 +133,7 @@ class Studio:
 
     # ------------------------------------------------------------ the point cloud and camera
     def _draw_scan(self, view: ClientView) -> None:
-        """A new scan: send all its points, then frame it."""
+        """A new scan: send its points (a subsample of a large one), then frame it."""
         t0 = time.perf_counter()
         self.reshow(view)
         log.info("load %s: scan sent in %.0f ms", view.key, 1000 * (time.perf_counter() - t0))
@@ -153,14 +154,16 @@ class Studio:
                 view.cloud.colors = view_colors(view)
 
     def reshow(self, view: ClientView) -> None:
-        """Send the shown subset of points again (positions change, so not colors only)."""
+        """Send the shown subset of points again (positions change, so not colors only); of a
+        large scan at most DRAW_POINTS of them are drawn (pipeline.draw), clicks still act on all."""
         with view.lock:
             xyz = view.info.scan.xyz
+            view.draw = draw_set(xyz, DRAW_POINTS, None if len(view.shown) == len(xyz) else view.shown)
             view.cloud = view.client.scene.add_point_cloud(
                 "/scan",
-                xyz if len(view.shown) == len(xyz) else xyz[view.shown],
+                view.draw.xyz,
                 view_colors(view),
-                point_size=view.info.point_size,
+                point_size=view.point_size,
                 point_shape="circle",
                 point_shading="flat",
             )

@@ -6,7 +6,6 @@ the controller announces them with `view.emit(event)` (the events are listed in 
 
 from __future__ import annotations
 
-import functools
 import threading
 from dataclasses import dataclass, field
 from typing import Callable
@@ -14,6 +13,7 @@ from typing import Callable
 import numpy as np
 
 from app.editing import EditSession
+from pipeline.draw import DrawSet
 from pipeline.scan import Scan
 
 
@@ -23,11 +23,6 @@ class ScanInfo:
 
     scan: Scan
     spacing: float  # median nearest-neighbour distance (unit sphere)
-
-    @functools.cached_property
-    def sq_norms(self) -> np.ndarray:
-        """|x|^2 per point, so a pick is two mat-vec products instead of an (N, 3) difference."""
-        return np.einsum("ij,ij->i", self.scan.xyz, self.scan.xyz)
 
     @property
     def point_size(self) -> float:
@@ -55,11 +50,19 @@ class ClientView:
     review_rows: list[tuple[str, float]] = field(default_factory=list)  # (part, IoU 0-1), worst first
     status: str = "No scan loaded."
     cloud: object | None = None
-    cache: tuple[str, int, np.ndarray] | None = None  # (color mode, session version, (N, 3) colors)
+    draw: DrawSet | None = None  # the shown points actually sent (at most pipeline.draw.DRAW_POINTS)
+    cache: tuple | None = None  # (color mode, session version, draw, (M, 3) colors of the drawn points)
+    progress: tuple[float, str] = (1.0, "")  # background preparation of the scan (fraction, stage)
     gui: dict = field(default_factory=dict)  # the panels' handles, by name
     listeners: dict[str, list[Callable]] = field(default_factory=dict)
     lock: threading.RLock = field(default_factory=threading.RLock)  # drawing state (cloud, cache, shown)
     actions: threading.Lock = field(default_factory=threading.Lock)  # one scene gesture at a time, in order
+
+    @property
+    def point_size(self) -> float:
+        """Drawn point size: thinned drawings use bigger points, so the surface stays closed."""
+        thinning = self.draw.thinning if self.draw is not None else 1.0
+        return float(min(self.info.point_size * thinning, 0.05))
 
     def on(self, event: str, fn: Callable[[ClientView], object]) -> None:
         self.listeners.setdefault(event, []).append(fn)

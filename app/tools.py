@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from app.colors import drawn
 from app.picking import Camera, pick_ray, select_rect
 from app.state import ClientView
 from pipeline.errors import ScanError
@@ -53,15 +54,13 @@ class ToolActions:
         return point
 
     def pick(self, view: ClientView, origin, direction) -> int | None:
-        info = view.info
-        shown = None
-        if len(view.shown) < info.scan.n:
-            shown = np.zeros(info.scan.n, bool)
-            shown[view.shown] = True
+        """The drawn point under the ray (what the user sees; of a large scan a subsample), as a
+        scan index: its superpoint then acts on every point."""
+        draw = drawn(view)
         for factor in (1.0, 3.0):
-            point = pick_ray(info.scan.xyz, origin, direction, factor * info.point_size, shown, info.sq_norms)
+            point = pick_ray(draw.xyz, origin, direction, factor * view.point_size, None, draw.sq_norms)
             if point is not None:
-                return point
+                return int(draw.idx[point])
         return None
 
     def rectangle(self, view: ClientView, camera: Camera, screen_min, screen_max, erase: bool = False) -> int:

@@ -51,6 +51,10 @@ class Preparation:
     def done(self) -> bool:
         return self._done.is_set()
 
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait for the thread to finish (an app closing must not leave torch running in it)."""
+        return self._done.wait(timeout)
+
     def superpoints(self, timeout: float | None = None) -> Superpoints:
         if not self._sp_ready.wait(timeout):
             raise TimeoutError("superpoints are not ready yet")

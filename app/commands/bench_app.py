@@ -4,6 +4,11 @@ Runs the real app on a temporary project holding one demo chair of --points poin
 test websocket client, and times (a) a click message from entering the server's handler to the
 recolor being queued for sending, (b) a load request to the point cloud being queued, plus the
 client-observed round trips of both (which add serialization, socket and decode time).
+
+Issue 14 (2M points): the scan on screen within 2 s of Load (of a large scan a subsample is
+drawn: pipeline.draw), a click recolors within 30 ms server-side, peak memory at most 3 GB. The
+demo scan is made in a child process, so `peak_rss_mb` is the app's (server, scan, session,
+superpoints, views) and not the generator's.
 """
 
 from __future__ import annotations
@@ -21,14 +26,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--points", type=int, default=300_000)
     parser.add_argument("--clicks", type=int, default=30, help="clicks to time (median reported; at least 20)")
     parser.add_argument("--loads", type=int, default=5, help="cold loads to time (median reported)")
-    parser.add_argument("--json", dest="json_path", default=None, help="write {points, click_to_recolor_ms, load_ms}")
+    parser.add_argument("--json", dest="json_path", default=None,
+                        help="write {points, drawn, click_to_recolor_ms, load_ms, first_load_ms, prepare_s, peak_rss_mb}")
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
+    import resource
+    import subprocess
+    import sys
 
-    from pipeline.atomic import atomic_write_bytes
-    from pipeline.demo import generate, npz_bytes
+    import numpy as np
 
     from app.viser_client import ViserClient
 
@@ -38,20 +45,24 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp) / "bench"
         t0 = time.perf_counter()
-        scan = generate("Chair", seed=0, points=args.points)
-        path = folder / "scans" / "chair.npz"
-        atomic_write_bytes(path, npz_bytes(xyz=scan.xyz, rgb=scan.rgb, normal=scan.normal, sem=scan.sem, ins=scan.ins))
-        atomic_write_bytes(path.with_suffix(".json"), json.dumps({"category": "Chair", "parts": list(scan.parts)}).encode())
-        print(f"made a {scan.n:,}-point chair in {time.perf_counter() - t0:.1f} s")
+        subprocess.run([sys.executable, "-c", MAKE_SCAN, str(folder / "scans" / "chair.npz"), str(args.points)], check=True)
+        print(f"made a {args.points:,}-point chair in {time.perf_counter() - t0:.1f} s (in a child process)")
 
         studio = TimedStudio(folder, port=0, start_worker=False).start()
         try:
+            t0 = time.perf_counter()
             client = ViserClient(studio.port)
             client.camera((1.2, 0.8, 1.7), (0, 0, 0))
-            t0 = time.perf_counter()
-            client.wait(lambda: re.search(r"\d+ superpoints", client.texts()), 600, "the session (superpoints)")
-            print(f"superpoints for the first load: {time.perf_counter() - t0:.1f} s (once per scan, after the scan is shown)")
+            client.wait(lambda: "/scan" in client.scene and studio.views, 120, "the first scan")
             view = next(iter(studio.views.values()))
+            first_load_ms = studio.load_ms[0] if studio.load_ms else float("nan")
+            client.wait(lambda: re.search(r"\d+ superpoints", client.texts()), 600, "the session (superpoints)")
+            superpoints_s = time.perf_counter() - t0
+            studio.preparation(view.key).wait(600)
+            prepare_s = time.perf_counter() - t0
+            scan = view.info.scan
+            print(f"first load: scan queued {first_load_ms:.0f} ms after the tab's load began; superpoints ready "
+                  f"{superpoints_s:.1f} s, views too {prepare_s:.1f} s after connecting (in the background)")
             client.set_value("Color by", "instance")  # every edit then changes colors (a new instance id)
             client.wait(lambda: view.mode == "instance", 30, "instance colors")
 
@@ -83,25 +94,45 @@ def run(args: argparse.Namespace) -> int:
                 client.click_button("Load scan")
                 client.wait(lambda: len(studio.load_ms) > len(load_ms), 60, "the load")
                 load_ms.append(studio.load_ms[-1])
-                client.wait(lambda: "/scan" in client.scene and len(client.points()) == scan.n, 60, "the scan")
+                client.wait(lambda: "/scan" in client.scene and len(client.points()) == view.draw.m, 60, "the scan")
                 load_rt.append(1000 * (time.perf_counter() - t))
             client.close()
         finally:
             studio.stop()
 
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     result = {
         "points": int(scan.n),
+        "drawn": int(view.draw.m),
         "click_to_recolor_ms": round(statistics.median(timed), 2),
         "load_ms": round(statistics.median(load_ms), 1),
+        "first_load_ms": round(first_load_ms, 1),
+        "superpoints_s": round(superpoints_s, 2),
+        "prepare_s": round(prepare_s, 2),
+        "peak_rss_mb": round(peak_mb),
     }
-    print(f"points                      {scan.n:,}")
+    load_target = 2000 if scan.n >= 1_000_000 else 1000
+    print(f"points                      {scan.n:,} ({view.draw.m:,} drawn)")
     print(f"click -> recolor queued     median {result['click_to_recolor_ms']:.1f} ms over {len(timed)} clicks (target <= 30)")
     print(f"click round trip (client)   median {statistics.median(round_trips):.1f} ms")
-    print(f"load -> scan queued         median {result['load_ms']:.0f} ms over {len(load_ms)} cold loads (target <= 1000)")
+    print(f"load -> scan queued         median {result['load_ms']:.0f} ms over {len(load_ms)} cold loads (target <= {load_target})")
     print(f"load round trip (client)    median {statistics.median(load_rt):.0f} ms")
+    print(f"peak memory                 {peak_mb:.0f} MB (target <= 3000 at 2M points)")
     if args.json_path:
         Path(args.json_path).write_text(json.dumps(result, indent=1) + "\n")
     return 0
+
+
+MAKE_SCAN = """
+import json, sys
+from pathlib import Path
+from pipeline.atomic import atomic_write_bytes
+from pipeline.demo import generate, npz_bytes
+path, points = Path(sys.argv[1]), int(sys.argv[2])
+scan = generate("Chair", seed=0, points=points)
+atomic_write_bytes(path, npz_bytes(xyz=scan.xyz, rgb=scan.rgb, normal=scan.normal, sem=scan.sem, ins=scan.ins))
+atomic_write_bytes(path.with_suffix(".json"), json.dumps({"category": "Chair", "parts": list(scan.parts)}).encode())
+"""
 
 
 def _timed_studio():

@@ -1,4 +1,5 @@
-"""Scan panel: the project's scans (with new / edited / pushed), Load, Upload, the status line."""
+"""Scan panel: the project's scans (with new / edited / pushed), Load, Upload, the status line,
+and a progress bar while the loaded scan is prepared in the background (superpoints, views)."""
 
 from __future__ import annotations
 
@@ -22,6 +23,8 @@ def build(controller, view) -> None:
         g["load"] = gui.add_button("Load scan", icon=viser.Icon.FOLDER_OPEN)
         g["upload"] = gui.add_upload_button("Upload scan", icon=viser.Icon.UPLOAD, hint="PLY, PCD, XYZ, NPZ, OBJ, GLB, STL")
         g["status"] = gui.add_markdown(view.status)
+        g["prepare"] = gui.add_progress_bar(0.0, visible=False, animated=True)
+        g["prepare_stage"] = gui.add_markdown("", visible=False)
 
     g["load"].on_click(bind(view, lambda: controller.load(view, key_of(g["scan"].value))))
     g["upload"].on_upload(bind(view, lambda: controller.upload(view, g["upload"].value.name, g["upload"].value.content)))
@@ -37,5 +40,13 @@ def build(controller, view) -> None:
     def status(view) -> None:
         g["status"].content = view.status
 
+    def progress(view) -> None:
+        fraction, text = view.progress
+        busy = fraction < 1.0
+        g["prepare"].value = 100.0 * fraction
+        g["prepare"].visible = g["prepare_stage"].visible = busy
+        g["prepare_stage"].content = f"Preparing: {text} ({100 * fraction:.0f}%)" if busy else ""
+
     view.on("scans", refresh_list)
     view.on("status", status)
+    view.on("progress", progress)
