@@ -10,6 +10,12 @@ With exact mesh normals and flat material colors, two coplanar same-colored door
 constant region, so the official features alone leave them in one superpoint (purity 0.968 on
 ../shared/data/fused, under the 0.97 target); the position term bounds a superpoint's extent
 (0.2: purity 0.98, about 1.5x the superpoints, +5% CPU). `position_weight=0` is the official cut.
+
+Large scans (issue 14): cut pursuit costs about N^1.5, so a scan of more than CUT_POINTS points
+is cut on a voxel subsample of that many, each sample's fit weighted by the points it stands for,
+and every point then joins a superpoint of its nearest samples. Measured (`partslip bench
+superpoints --dense 1000000 --shapes 12` on ../shared/data/raw): purity 0.9964 at 1M points vs
+0.9964 on the same shapes' fused 50k scans; 3.1 s CPU per 1M-point scan (was ~35 s).
 """
 
 from __future__ import annotations
@@ -117,9 +123,14 @@ def compute_superpoints(
         report(1.0, "superpoints done")
         return Superpoints(labels, adjacency(labels, edges) if edges.size else np.zeros((0, 2), np.int32))
     report(0.0, f"sampling {max_points:,} of {n:,} points")
-    sample = voxel_sample(scan.xyz, max_points)
+    sample, represented = voxel_sample(scan.xyz, max_points)
     report(0.1, f"superpoints of {sample.size:,} sampled points")
-    sub_labels, sub_edges = cut(scan.xyz[sample], features[sample], values[sample], reg, k, min_size)
+    # Each sample stands for the points of its voxel. Weighting its fit by that count times
+    # sqrt(M/N) keeps the balance of fit (grows as N) and cut length (as sqrt(N)) that cut
+    # pursuit on all N points would see: dense scans get finer superpoints, as they did when
+    # cut whole (unweighted, a 1M-point scan was cut like a 100k one: dense-scan purity fell).
+    weight = represented * np.sqrt(sample.size / n)
+    sub_labels, sub_edges = cut(scan.xyz[sample], features[sample], values[sample], reg, k, min_size, weight)
     report(0.6, f"assigning {n:,} points to superpoints")
     labels = assign_to_samples(scan.xyz, values, sample, sub_labels)
     report(1.0, "superpoints done")
@@ -132,7 +143,13 @@ def compute_superpoints(
 
 
 def cut(
-    xyz: np.ndarray, features: np.ndarray, values: np.ndarray, reg: float, k: int, min_size: int
+    xyz: np.ndarray,
+    features: np.ndarray,
+    values: np.ndarray,
+    reg: float,
+    k: int,
+    min_size: int,
+    vertex_weights: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Cut pursuit on the kNN graph of `xyz`, small pieces merged: (labels (N,) int32, edges (E, 2))."""
     from pycut_pursuit.cp_d0_dist import cp_d0_dist
@@ -149,6 +166,7 @@ def cut(
         first_edge,
         edges[:, 1].astype(np.uint32),
         edge_weights=(reg * weights).astype(np.float32),
+        vert_weights=None if vertex_weights is None else np.asarray(vertex_weights, np.float32),
         verbose=False,
         max_num_threads=THREADS,
         **CP_OPTIONS,
@@ -156,15 +174,16 @@ def cut(
     return merge_small(comp.astype(np.int64), edges, weights, min_size), edges
 
 
-def voxel_sample(xyz: np.ndarray, target: int) -> np.ndarray:
-    """Sorted indices of one point per occupied voxel, at most `target` of them (and near it).
+def voxel_sample(xyz: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
+    """(sorted indices, points per voxel) of one point per occupied voxel, at most `target`
+    of them (and near it).
 
     The voxel size is fitted to the target (a surface's occupied voxels grow as 1/size^2); the
     point kept in a voxel is its lowest-indexed one, so the sample depends on the scan alone.
     """
     n = xyz.shape[0]
     if n <= target:
-        return np.arange(n)
+        return np.arange(n), np.ones(n, np.int64)
     lo = xyz.min(axis=0)
     extent = float((xyz.max(axis=0) - lo).max()) or 1.0
     size = extent / np.sqrt(target)
@@ -175,17 +194,20 @@ def voxel_sample(xyz: np.ndarray, target: int) -> np.ndarray:
         key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
         order = np.argsort(key, kind="stable")
         sorted_key = key[order]
-        first = order[np.r_[True, sorted_key[1:] != sorted_key[:-1]]]
-        if first.size <= target:
-            best = first
-            if first.size >= 0.9 * target:
+        starts = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
+        if starts.size <= target:
+            best = (order[starts], np.diff(np.r_[starts, n]))
+            if starts.size >= 0.9 * target:
                 break
-            size *= max(np.sqrt(first.size / target), 0.8)
+            size *= max(np.sqrt(starts.size / target), 0.8)
         else:
-            size *= max(np.sqrt(first.size / target), 1.02)
+            size *= max(np.sqrt(starts.size / target), 1.02)
     if best is None:  # did not get under the target (e.g. a line of points): thin evenly
-        best = np.linspace(0, n - 1, target).astype(np.int64)
-    return np.sort(best)
+        picked = np.linspace(0, n - 1, target).astype(np.int64)
+        return picked, np.diff(np.r_[picked, n])
+    first, counts = best
+    rank = np.argsort(first)
+    return first[rank], counts[rank]
 
 
 def assign_to_samples(

@@ -195,11 +195,12 @@ def test_voxel_sample_is_near_the_target_and_deterministic():
 
     xyz = np.random.default_rng(0).random((20000, 3)).astype(np.float32)
     xyz[:, 2] = 0.0  # a surface
-    a, b = voxel_sample(xyz, 3000), voxel_sample(xyz, 3000)
+    (a, counts), (b, _) = voxel_sample(xyz, 3000), voxel_sample(xyz, 3000)
     assert np.array_equal(a, b)
     assert 0.6 * 3000 <= a.size <= 3000
     assert np.all(np.diff(a) > 0)
-    assert voxel_sample(xyz[:100], 3000).tolist() == list(range(100))
+    assert counts.sum() == 20000 and counts.min() >= 1  # every point is represented once
+    assert voxel_sample(xyz[:100], 3000)[0].tolist() == list(range(100))
 
 
 def test_sampled_points_keep_their_own_superpoint():
