@@ -8,7 +8,8 @@ client-observed round trips of both (which add serialization, socket and decode 
 Issue 14 (2M points): the scan on screen within 2 s of Load (of a large scan a subsample is
 drawn: pipeline.draw), a click recolors within 30 ms server-side, peak memory at most 3 GB. The
 demo scan is made in a child process, so `peak_rss_mb` is the app's (server, scan, session,
-superpoints, views) and not the generator's.
+superpoints, views) and not the generator's. On a shared machine wall times include waiting for
+a core: `click_cpu_ms` / `load_cpu_ms` are the CPU time of the handler's own thread.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clicks", type=int, default=30, help="clicks to time (median reported; at least 20)")
     parser.add_argument("--loads", type=int, default=5, help="cold loads to time (median reported)")
     parser.add_argument("--json", dest="json_path", default=None,
-                        help="write {points, drawn, click_to_recolor_ms, load_ms, first_load_ms, prepare_s, peak_rss_mb}")
+                        help="write {points, drawn, click_to_recolor_ms, click_cpu_ms, load_ms, load_cpu_ms, first_load_ms, superpoints_s, prepare_s, peak_rss_mb}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -82,8 +83,9 @@ def run(args: argparse.Namespace) -> int:
                     client.wait(lambda: client.messages > seen, 30, "the recolor")
                     round_trips.append(1000 * (time.perf_counter() - t))
             timed = [ms for ms, changed in zip(studio.click_ms, studio.click_changed) if changed]
+            timed_cpu = [ms for ms, changed in zip(studio.click_cpu_ms, studio.click_changed) if changed]
 
-            load_ms, load_rt = [], []
+            load_ms, load_rt, load_cpu = [], [], []
             for _ in range(args.loads):
                 with studio._lock:
                     studio._infos.clear()  # a cold load: read the file again
@@ -94,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
                 client.click_button("Load scan")
                 client.wait(lambda: len(studio.load_ms) > len(load_ms), 60, "the load")
                 load_ms.append(studio.load_ms[-1])
+                load_cpu.append(studio.load_cpu_ms[-1])
                 client.wait(lambda: "/scan" in client.scene and len(client.points()) == view.draw.m, 60, "the scan")
                 load_rt.append(1000 * (time.perf_counter() - t))
             client.close()
@@ -105,7 +108,9 @@ def run(args: argparse.Namespace) -> int:
         "points": int(scan.n),
         "drawn": int(view.draw.m),
         "click_to_recolor_ms": round(statistics.median(timed), 2),
+        "click_cpu_ms": round(statistics.median(timed_cpu), 2),
         "load_ms": round(statistics.median(load_ms), 1),
+        "load_cpu_ms": round(statistics.median(load_cpu), 1),
         "first_load_ms": round(first_load_ms, 1),
         "superpoints_s": round(superpoints_s, 2),
         "prepare_s": round(prepare_s, 2),
@@ -113,9 +118,11 @@ def run(args: argparse.Namespace) -> int:
     }
     load_target = 2000 if scan.n >= 1_000_000 else 1000
     print(f"points                      {scan.n:,} ({view.draw.m:,} drawn)")
-    print(f"click -> recolor queued     median {result['click_to_recolor_ms']:.1f} ms over {len(timed)} clicks (target <= 30)")
+    print(f"click -> recolor queued     median {result['click_to_recolor_ms']:.1f} ms over {len(timed)} clicks, "
+          f"{result['click_cpu_ms']:.1f} ms cpu of the handler's thread (target <= 30)")
     print(f"click round trip (client)   median {statistics.median(round_trips):.1f} ms")
-    print(f"load -> scan queued         median {result['load_ms']:.0f} ms over {len(load_ms)} cold loads (target <= {load_target})")
+    print(f"load -> scan queued         median {result['load_ms']:.0f} ms over {len(load_ms)} cold loads, "
+          f"{result['load_cpu_ms']:.0f} ms cpu (target <= {load_target})")
     print(f"load round trip (client)    median {statistics.median(load_rt):.0f} ms")
     print(f"peak memory                 {peak_mb:.0f} MB (target <= 3000 at 2M points)")
     if args.json_path:
@@ -145,12 +152,14 @@ def _timed_studio():
             super().__init__(*a, **kw)
             self.click_ms: list[float] = []
             self.click_changed: list[bool] = []
+            self.click_cpu_ms: list[float] = []
             self.load_ms: list[float] = []
-            self._load_t0 = time.perf_counter()
+            self.load_cpu_ms: list[float] = []
+            self._load_t0 = self._load_cpu0 = time.perf_counter()
             load = self.controller.load  # the panels call the controller's load: time it there
 
             def timed_load(view, key: str) -> None:
-                self._load_t0 = time.perf_counter()
+                self._load_t0, self._load_cpu0 = time.perf_counter(), time.thread_time()
                 load(view, key)
 
             self.controller.load = timed_load
@@ -164,13 +173,15 @@ def _timed_studio():
         def _time_click(self, handler, event) -> None:
             view = self._view_of(event)
             version = view.session.version if view and view.session else -1
-            t = time.perf_counter()
+            t, cpu = time.perf_counter(), time.thread_time()
             handler(event)
             self.click_ms.append(1000 * (time.perf_counter() - t))
+            self.click_cpu_ms.append(1000 * (time.thread_time() - cpu))
             self.click_changed.append(bool(view and view.session and view.session.version != version))
 
         def _frame_camera(self, view) -> None:  # the scan has been queued when load frames the camera
             self.load_ms.append(1000 * (time.perf_counter() - self._load_t0))
+            self.load_cpu_ms.append(1000 * (time.thread_time() - self._load_cpu0))
             super()._frame_camera(view)
 
     return TimedStudio
