@@ -123,7 +123,8 @@ def compute_superpoints(
         report(1.0, "superpoints done")
         return Superpoints(labels, adjacency(labels, edges) if edges.size else np.zeros((0, 2), np.int32))
     report(0.0, f"sampling {max_points:,} of {n:,} points")
-    sample, represented = voxel_sample(scan.xyz, max_points)
+    grid = voxel_sample(scan.xyz, max_points)
+    sample, represented = grid.idx, grid.counts
     report(0.1, f"superpoints of {sample.size:,} sampled points")
     # Each sample stands for the points of its voxel. Weighting its fit by that count times
     # sqrt(M/N) keeps the balance of fit (grows as N) and cut length (as sqrt(N)) that cut
@@ -132,7 +133,15 @@ def compute_superpoints(
     weight = represented * np.sqrt(sample.size / n)
     sub_labels, sub_edges = cut(scan.xyz[sample], features[sample], values[sample], reg, k, min_size, weight)
     report(0.6, f"assigning {n:,} points to superpoints")
-    labels = assign_to_samples(scan.xyz, values, sample, sub_labels)
+    # A point whose voxel and all 26 neighbouring voxels are sampled into one superpoint joins
+    # it (its nearest samples lie there); only points near a boundary are matched by fit.
+    labels = np.empty(n, np.int32)
+    rest = np.arange(n)
+    if grid.voxel is not None:
+        settled = interior_voxels(grid, sub_labels)[grid.voxel]
+        labels[settled] = sub_labels[grid.voxel[settled]]
+        rest = np.flatnonzero(~settled)
+    labels[rest] = assign_to_samples(scan.xyz, values, sample, sub_labels, points=rest)
     report(1.0, "superpoints done")
     # ids in order of each superpoint's first point of the whole scan; the adjacency is the
     # subsample graph's (a boundary between two superpoints is sampled on both sides)
@@ -174,29 +183,38 @@ def cut(
     return merge_small(comp.astype(np.int64), edges, weights, min_size), edges
 
 
-def voxel_sample(xyz: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
-    """(sorted indices, points per voxel) of one point per occupied voxel, at most `target`
-    of them (and near it).
+@dataclass(frozen=True, eq=False)
+class VoxelSample:
+    idx: np.ndarray  # (M,) sorted indices of the sampled points, one per occupied voxel
+    counts: np.ndarray  # (M,) points in each sample's voxel
+    voxel: np.ndarray | None  # (N,) which sample's voxel each point is in (None: not a grid)
+    cells: np.ndarray | None  # (M, 3) integer voxel coordinates of each sample
+
+
+def voxel_sample(xyz: np.ndarray, target: int) -> VoxelSample:
+    """One point per occupied voxel, at most `target` of them (and near it).
 
     The voxel size is fitted to the target (a surface's occupied voxels grow as 1/size^2); the
     point kept in a voxel is its lowest-indexed one, so the sample depends on the scan alone.
     """
     n = xyz.shape[0]
     if n <= target:
-        return np.arange(n), np.ones(n, np.int64)
+        return VoxelSample(np.arange(n), np.ones(n, np.int64), None, None)
     lo = xyz.min(axis=0)
     extent = float((xyz.max(axis=0) - lo).max()) or 1.0
     size = extent / np.sqrt(target)
+    if n > 8 * target:  # fit the size on every k-th point first (each voxel still holds several)
+        size = _fit_voxel_size(xyz[:: n // (4 * target)] - lo, target, size)
     best = None
     for _ in range(8):
         cell = np.floor((xyz - lo) / size).astype(np.int64)
         dims = cell.max(axis=0) + 1
         key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-        order = np.argsort(key, kind="stable")
-        sorted_key = key[order]
-        starts = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
+        order, sorted_key = _stable_order(key)
+        is_start = np.r_[True, sorted_key[1:] != sorted_key[:-1]]
+        starts = np.flatnonzero(is_start)
         if starts.size <= target:
-            best = (order[starts], np.diff(np.r_[starts, n]))
+            best = (order, starts, is_start, cell)
             if starts.size >= 0.9 * target:
                 break
             size *= max(np.sqrt(starts.size / target), 0.8)
@@ -204,35 +222,91 @@ def voxel_sample(xyz: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
             size *= max(np.sqrt(starts.size / target), 1.02)
     if best is None:  # did not get under the target (e.g. a line of points): thin evenly
         picked = np.linspace(0, n - 1, target).astype(np.int64)
-        return picked, np.diff(np.r_[picked, n])
-    first, counts = best
-    rank = np.argsort(first)
-    return first[rank], counts[rank]
+        return VoxelSample(picked, np.diff(np.r_[picked, n]), None, None)
+    order, starts, is_start, cell = best
+    first, counts = order[starts], np.diff(np.r_[starts, n])  # per voxel, in key order
+    rank = np.argsort(first)  # key order -> index order
+    position = np.empty(rank.size, np.int64)
+    position[rank] = np.arange(rank.size)
+    voxel = np.empty(n, np.int64)
+    voxel[order] = position[np.cumsum(is_start) - 1]
+    return VoxelSample(first[rank], counts[rank], voxel, cell[first[rank]])
+
+
+def _stable_order(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(stable argsort, sorted keys) of non-negative int64 keys: one plain sort of key * n + index
+    (numpy's SIMD sort is ~10x faster than a stable argsort at 2M points)."""
+    n = key.size
+    if n and int(key.max()) < (2**62) // n:
+        packed = np.sort(key * n + np.arange(n, dtype=np.int64))
+        return packed % n, packed // n
+    order = np.argsort(key, kind="stable")
+    return order, key[order]
+
+
+def _fit_voxel_size(xyz: np.ndarray, target: int, size: float) -> float:
+    """A voxel size at which `xyz` (corner at 0) occupies 0.9-1.0 x `target` voxels."""
+    for _ in range(8):
+        cell = np.floor(xyz / size).astype(np.int64)
+        dims = cell.max(axis=0) + 1
+        count = _sorted_unique((cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]).size
+        if 0.9 * target <= count <= target:
+            break
+        size *= float(np.clip(np.sqrt(count / target), 0.8, 1.25)) if count < 0.9 * target else max(np.sqrt(count / target), 1.02)
+    return size
+
+
+def interior_voxels(grid: VoxelSample, labels: np.ndarray) -> np.ndarray:
+    """(M,) True where every occupied voxel of the 26 around a sample's has its label."""
+    cells = grid.cells
+    dims = cells.max(axis=0) + 3  # room for the -1 / +1 neighbours after a shift by one
+    key = lambda c: ((c[:, 0] + 1) * dims[1] + (c[:, 1] + 1)) * dims[2] + (c[:, 2] + 1)  # noqa: E731
+    own = key(cells)
+    order = np.argsort(own)
+    sorted_keys = own[order]
+    interior = np.ones(cells.shape[0], bool)
+    for d in np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"), -1).reshape(-1, 3):
+        if not d.any():
+            continue
+        probe = key(cells + d)
+        at = np.minimum(np.searchsorted(sorted_keys, probe), sorted_keys.size - 1)
+        found = sorted_keys[at] == probe
+        interior &= ~found | (labels[order[at]] == labels)
+    return interior
 
 
 def assign_to_samples(
-    xyz: np.ndarray, values: np.ndarray, sample: np.ndarray, sample_labels: np.ndarray, k: int = ASSIGN_K
+    xyz: np.ndarray,
+    values: np.ndarray,
+    sample: np.ndarray,
+    sample_labels: np.ndarray,
+    k: int = ASSIGN_K,
+    points: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(N,) int32 labels: each point joins the superpoint, among those of its `k` nearest sampled
-    points, whose mean value (normal, color, position: what cut pursuit fitted) is nearest its own.
+    """int32 labels of `points` (default all): each joins the superpoint, among those of its `k`
+    nearest sampled points, whose mean value (normal, color, position: what cut pursuit fitted)
+    is nearest its own.
 
     Nearest-sample alone would cut straight through a sampled voxel at a color or crease
     boundary; the fit decides there, while the k nearest samples keep every choice local.
     A sampled point is its own nearest sample and keeps its label.
     """
+    points = np.arange(xyz.shape[0]) if points is None else np.asarray(points, np.int64)
     count = int(sample_labels.max()) + 1
     sums = np.zeros((count, values.shape[1]), np.float64)
     np.add.at(sums, sample_labels, values[sample])
     means = (sums / np.bincount(sample_labels, minlength=count)[:, None]).astype(np.float32)
     k = min(k, sample.size)
-    _, nbr = cKDTree(xyz[sample]).query(xyz, k=k, workers=KNN_WORKERS)
-    nbr = nbr.reshape(xyz.shape[0], k)
-    labels = np.empty(xyz.shape[0], np.int32)
-    for start in range(0, xyz.shape[0], ASSIGN_CHUNK):  # chunks bound the (chunk, k, D) temporary
-        stop = min(start + ASSIGN_CHUNK, xyz.shape[0])
+    labels = np.empty(points.size, np.int32)
+    if not points.size:
+        return labels
+    _, nbr = cKDTree(xyz[sample]).query(xyz[points], k=k, workers=KNN_WORKERS)
+    nbr = nbr.reshape(points.size, k)
+    for start in range(0, points.size, ASSIGN_CHUNK):  # chunks bound the (chunk, k, D) temporary
+        stop = min(start + ASSIGN_CHUNK, points.size)
         cand = sample_labels[nbr[start:stop]]  # (c, k) candidate superpoints
-        miss = ((means[cand] - values[start:stop, None, :]) ** 2).sum(axis=2)
-        miss[:, 0] = np.where(sample[nbr[start:stop, 0]] == np.arange(start, stop), -1.0, miss[:, 0])
+        miss = ((means[cand] - values[points[start:stop], None, :]) ** 2).sum(axis=2)
+        miss[:, 0] = np.where(sample[nbr[start:stop, 0]] == points[start:stop], -1.0, miss[:, 0])
         labels[start:stop] = cand[np.arange(stop - start), miss.argmin(axis=1)]
     return labels
 

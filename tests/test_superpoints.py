@@ -195,12 +195,28 @@ def test_voxel_sample_is_near_the_target_and_deterministic():
 
     xyz = np.random.default_rng(0).random((20000, 3)).astype(np.float32)
     xyz[:, 2] = 0.0  # a surface
-    (a, counts), (b, _) = voxel_sample(xyz, 3000), voxel_sample(xyz, 3000)
-    assert np.array_equal(a, b)
+    grid, again = voxel_sample(xyz, 3000), voxel_sample(xyz, 3000)
+    a, counts = grid.idx, grid.counts
+    assert np.array_equal(a, again.idx)
     assert 0.6 * 3000 <= a.size <= 3000
     assert np.all(np.diff(a) > 0)
     assert counts.sum() == 20000 and counts.min() >= 1  # every point is represented once
-    assert voxel_sample(xyz[:100], 3000)[0].tolist() == list(range(100))
+    assert np.array_equal(np.bincount(grid.voxel, minlength=a.size), counts)
+    assert np.array_equal(grid.voxel[a], np.arange(a.size))  # a sample lies in its own voxel
+    # points of one voxel share its integer cell
+    size = np.ptp(xyz[grid.voxel == 5], axis=0).max()
+    assert size < 2.0 / np.sqrt(3000)
+    assert voxel_sample(xyz[:100], 3000).idx.tolist() == list(range(100))
+
+
+def test_interior_voxels_see_their_26_neighbours():
+    from pipeline.superpoints import VoxelSample, interior_voxels
+
+    cells = np.array([[x, y, 0] for x in range(4) for y in range(3)])  # a 4 x 3 sheet of voxels
+    labels = (cells[:, 0] >= 2).astype(np.int32)  # left half 0, right half 1
+    grid = VoxelSample(np.arange(len(cells)), np.ones(len(cells), np.int64), None, cells)
+    interior = interior_voxels(grid, labels)
+    assert np.array_equal(interior, (cells[:, 0] == 0) | (cells[:, 0] == 3))  # columns 1, 2 touch the other label
 
 
 def test_sampled_points_keep_their_own_superpoint():
