@@ -178,11 +178,13 @@ class Controller(ToolActions):
         view.emit("status")
 
     def load(self, view: ClientView, key: str) -> None:
-        """Show the scan at once (its own labels or colors), then attach the shared session."""
+        """Show the scan at once (its own labels or colors); the shared session is attached when
+        the scan's background preparation has its superpoints (a progress bar meanwhile)."""
         info = self.info(key)
         with view.lock:
             view.key, view.info, view.session, view.review, view.review_rows = key, info, None, None, []
             view.cache = None  # colors of the previous scan: its version number may equal this one's
+            view.draw = None  # the drawn subset of the previous scan
             view.shown, view.focus = np.arange(info.scan.n), None
             view.active_instance, view.pending = None, []
             if info.scan.category:
