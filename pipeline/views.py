@@ -7,6 +7,8 @@ multi-view aggregation), so they must be exact: a z-buffer over points, not a me
 from __future__ import annotations
 
 import sys
+import threading
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Sequence
 
@@ -14,6 +16,13 @@ import numpy as np
 
 if TYPE_CHECKING:
     from pipeline.scan import Scan
+
+# Torch intra-op threads while rendering on the CPU (None: torch's own choice). The renderer is
+# ~25 small ops per view; on the shared 2-core machine 2 threads spent 2-5x the CPU spinning
+# (10 views of 1M points: 1.24 s CPU on one thread, 2.81 s on two; of 50k: 0.30 vs 1.67 s).
+CPU_THREADS: int | None = 1
+_threads_lock = threading.Lock()
+_threads_users = [0, 0]  # renders in progress, torch's thread count before the first of them
 
 # (elevation, azimuth) in degrees, from the official PartSLIP release.
 OFFICIAL_VIEWS: tuple[tuple[float, float], ...] = (
@@ -132,6 +141,26 @@ def _low_words(torch, keys):
     return (words[..., 0::2] if sys.byteorder == "little" else words[..., 1::2]).contiguous()
 
 
+@contextmanager
+def _cpu_threads(torch, device):
+    """Render on CPU_THREADS torch threads, restored after the last concurrent render ends."""
+    if CPU_THREADS is None or device.type != "cpu":
+        yield
+        return
+    with _threads_lock:
+        if _threads_users[0] == 0:
+            _threads_users[1] = torch.get_num_threads()
+            torch.set_num_threads(CPU_THREADS)
+        _threads_users[0] += 1
+    try:
+        yield
+    finally:
+        with _threads_lock:
+            _threads_users[0] -= 1
+            if _threads_users[0] == 0:
+                torch.set_num_threads(_threads_users[1])
+
+
 def render_views(
     scan: Scan,
     angles: Sequence[tuple[float, float]] = OFFICIAL_VIEWS,
@@ -155,6 +184,11 @@ def render_views(
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     dev = torch.device(device)
+    with _cpu_threads(torch, dev):
+        return _render(torch, dev, scan, angles_arr, size, fov, distance, radius)
+
+
+def _render(torch, dev, scan: Scan, angles_arr: np.ndarray, size: int, fov: float, distance: float, radius: float | None) -> Views:
     n, k = scan.n, angles_arr.shape[0]
     radius = default_radius(scan.xyz, fov, distance) if radius is None else float(radius)
     offsets = torch.as_tensor(_disc_offsets(radius * size / 2.0), device=dev)

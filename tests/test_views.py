@@ -130,3 +130,20 @@ def views_depth_order(z: np.ndarray) -> np.ndarray:
     """The renderer's quantized depth (nearer = smaller), so ties are broken the same way."""
     z_near, z_far = 2.2 - 1.5, 2.2 + 1.5
     return (np.clip((z - z_near) / (z_far - z_near), 0, 1) * (2**31 - 1)).astype(np.int64)
+
+
+def test_cpu_render_uses_its_thread_count_and_restores_torch_s():
+    import torch
+
+    import pipeline.views as views
+
+    before = torch.get_num_threads()
+    seen = []
+    real = views._render
+    try:
+        views._render = lambda *a: seen.append(torch.get_num_threads()) or real(*a)
+        render_views(_scan([[0, 0, 0], [0.1, 0, 0]]), angles=[(0, 0)], size=32, radius=0.05, device="cpu")
+    finally:
+        views._render = real
+    assert seen == [views.CPU_THREADS or before]
+    assert torch.get_num_threads() == before
