@@ -91,10 +91,11 @@ def run(args: argparse.Namespace) -> int:
                     studio._infos.clear()  # a cold load: read the file again
                 with client._cond:
                     client.scene.pop("/scan", None)  # wait for the new cloud, not the old one
+                done = len(studio.load_ms)  # the first load (on connect) is in there too
                 t = time.perf_counter()
                 client.set_value("Scan", client.props("Scan")["options"][0])
                 client.click_button("Load scan")
-                client.wait(lambda: len(studio.load_ms) > len(load_ms), 60, "the load")
+                client.wait(lambda: len(studio.load_ms) > done, 60, "the load")
                 load_ms.append(studio.load_ms[-1])
                 load_cpu.append(studio.load_cpu_ms[-1])
                 client.wait(lambda: "/scan" in client.scene and len(client.points()) == view.draw.m, 60, "the scan")

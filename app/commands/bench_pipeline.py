@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.scene import Scene
     from pipeline.superpoints import compute_superpoints
     from pipeline.timing import best_time
-    from pipeline.views import render_views
+    from pipeline.views import CPU_THREADS, render_views
 
     if args.points < 100:
         raise PartslipError(f"--points {args.points}: too few for a benchmark; use at least 100")
@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
 
     print(f"{scan.n:,} points ({args.category} seed {args.seed}), {views.k} views at {args.size}x{args.size}, "
           f"{superpoints.count} superpoints, {detections.m} boxes ({args.detector}); best of {args.repeat}, "
-          f"{torch.get_num_threads()} torch threads")
+          f"{torch.get_num_threads()} torch threads (views on the CPU: {CPU_THREADS or 'the same'})")
     targets = {**TARGETS, **TARGETS_1M} if scan.n >= 1_000_000 else TARGETS
     for stage, value in seconds.items():
         verdict = "ok" if value <= targets[stage] else "over"
