@@ -12,7 +12,7 @@ from pipeline.errors import ScanError
 
 class OrientActions:
     """Needs `self.project`, `self.info`, `self.registry`, `self.views`, `self._infos`,
-    `self._scenes`, `self._lock` and `self.fit_view` from the Controller."""
+    `self._preparations`, `self._lock` and `self.fit_view` from the Controller."""
 
     def up_of(self, key: str) -> str | None:
         """The up axis whose turn the scan has now, or None for another rotation (after 90° turns)."""
@@ -37,8 +37,8 @@ class OrientActions:
 
     def _turn(self, view: ClientView, rotation: np.ndarray) -> None:
         """Give the scan `rotation` (file -> y-up) everywhere: project.json, the shared session
-        (labels and superpoints stay, they are per point), every tab's cloud, and a fresh scene
-        for Propose (its views were rendered the old way up)."""
+        (labels and superpoints stay, they are per point), every tab's cloud, and a fresh
+        preparation for Propose (its views were rendered the old way up)."""
         from pipeline.orientation import reorient
 
         key = view.key
@@ -50,7 +50,7 @@ class OrientActions:
         info = ScanInfo(scan, old.spacing)
         with self._lock:
             self._infos[key] = info
-            self._scenes.pop(key, None)
+            self._preparations.pop(key, None)  # its views were rendered the old way up: prepare anew
         session = self.registry.loaded().get(key)
         if session is not None:
             with session.lock:

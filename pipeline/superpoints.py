@@ -10,11 +10,18 @@ With exact mesh normals and flat material colors, two coplanar same-colored door
 constant region, so the official features alone leave them in one superpoint (purity 0.968 on
 ../shared/data/fused, under the 0.97 target); the position term bounds a superpoint's extent
 (0.2: purity 0.98, about 1.5x the superpoints, +5% CPU). `position_weight=0` is the official cut.
+
+Large scans (issue 14): cut pursuit costs about N^1.5, so a scan of more than CUT_POINTS points
+is cut on a voxel subsample of that many, each sample's fit weighted by the points it stands for,
+and every point then joins a superpoint of its nearest samples. Measured (`partslip bench
+superpoints --dense 1000000 --shapes 12` on ../shared/data/raw): purity 0.9964 at 1M points vs
+0.9964 on the same shapes' fused 50k scans; 3.1 s CPU per 1M-point scan (was ~35 s).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from scipy import sparse
@@ -33,6 +40,15 @@ THREADS = 1
 # scan (1.48 s vs 2.50 s, measured on the loaded 2-core machine) for the same purity (0.9941 vs
 # 0.9951 over 10 fused shapes) and superpoint count.
 CP_OPTIONS = {"kmpp_init_num": 1, "split_iter_num": 1, "cp_dif_tol": 1e-2}
+# Cut pursuit costs about N^1.5 (1.1 s at 100k points, 23 s at 800k): larger scans are cut on a
+# voxel subsample of CUT_POINTS points, and the other points join a superpoint of their ASSIGN_K
+# nearest sampled points (measured: see compute_superpoints and `partslip bench superpoints`).
+CUT_POINTS = 100_000
+ASSIGN_K = 4
+ASSIGN_CHUNK = 65_536
+# kNN queries on 2 threads: each query point's answer is computed alone, so the result is the
+# same on any number of threads (unlike cut pursuit's).
+KNN_WORKERS = 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,7 +73,7 @@ def knn_edges(xyz: np.ndarray, k: int = 10) -> np.ndarray:
     k = min(k, n - 1)
     if k < 1:
         return np.zeros((0, 2), np.int64)
-    _, nbr = cKDTree(xyz).query(xyz, k=k + 1, workers=THREADS)
+    _, nbr = cKDTree(xyz).query(xyz, k=k + 1, workers=KNN_WORKERS)
     src = np.repeat(np.arange(n, dtype=np.int64), k + 1)
     dst = nbr.reshape(-1).astype(np.int64)
     keep = src != dst  # drops self (duplicate points may push self out of column 0)
@@ -80,20 +96,78 @@ def edge_weights(xyz: np.ndarray, features: np.ndarray, edges: np.ndarray) -> np
 
 
 def compute_superpoints(
-    scan: Scan, reg: float = 0.05, k: int = 10, min_size: int = 10, position_weight: float = POSITION_WEIGHT
+    scan: Scan,
+    reg: float = 0.05,
+    k: int = 10,
+    min_size: int = 10,
+    position_weight: float = POSITION_WEIGHT,
+    max_points: int = CUT_POINTS,
+    progress: Callable[[float, str], None] | None = None,
 ) -> Superpoints:
-    """PartSLIP superpoints (official settings plus the position term): deterministic for a scan."""
-    from pycut_pursuit.cp_d0_dist import cp_d0_dist
+    """PartSLIP superpoints (official settings plus the position term): deterministic for a scan.
 
+    Scans of more than `max_points` points are cut on a voxel subsample of about that many points
+    and every point then joins the best-fitting superpoint among its nearest sampled points
+    (`assign_to_samples`), so the cost grows linearly with the scan instead of as N^1.5.
+    `progress(fraction, text)` hears of each stage (the app's progress bar).
+    """
+    report = progress or (lambda fraction, text: None)
     n = scan.n
     if n == 0:
         return Superpoints(np.zeros(0, np.int32), np.zeros((0, 2), np.int32))
-    edges = knn_edges(scan.xyz, k)
     features = point_features(scan)
-    if edges.shape[0] == 0:
-        return Superpoints(np.zeros(n, np.int32), np.zeros((0, 2), np.int32))
-    weights = edge_weights(scan.xyz, features, edges)
     values = np.hstack([features, position_weight * scan.xyz]) if position_weight else features
+    if n <= max_points:
+        report(0.0, f"superpoints of {n:,} points")
+        labels, edges = cut(scan.xyz, features, values, reg, k, min_size)
+        report(1.0, "superpoints done")
+        return Superpoints(labels, adjacency(labels, edges) if edges.size else np.zeros((0, 2), np.int32))
+    report(0.0, f"sampling {max_points:,} of {n:,} points")
+    grid = voxel_sample(scan.xyz, max_points)
+    sample, represented = grid.idx, grid.counts
+    report(0.1, f"superpoints of {sample.size:,} sampled points")
+    # Each sample stands for the points of its voxel. Weighting its fit by that count times
+    # sqrt(M/N) keeps the balance of fit (grows as N) and cut length (as sqrt(N)) that cut
+    # pursuit on all N points would see: dense scans get finer superpoints, as they did when
+    # cut whole (unweighted, a 1M-point scan was cut like a 100k one: dense-scan purity fell).
+    weight = represented * np.sqrt(sample.size / n)
+    sub_labels, sub_edges = cut(scan.xyz[sample], features[sample], values[sample], reg, k, min_size, weight)
+    report(0.6, f"assigning {n:,} points to superpoints")
+    # A point whose voxel and all 26 neighbouring voxels are sampled into one superpoint joins
+    # it (its nearest samples lie there); only points near a boundary are matched by fit.
+    labels = np.empty(n, np.int32)
+    rest = np.arange(n)
+    if grid.voxel is not None:
+        settled = interior_voxels(grid, sub_labels)[grid.voxel]
+        labels[settled] = sub_labels[grid.voxel[settled]]
+        rest = np.flatnonzero(~settled)
+    labels[rest] = assign_to_samples(scan.xyz, values, sample, sub_labels, points=rest)
+    report(1.0, "superpoints done")
+    # ids in order of each superpoint's first point of the whole scan; the adjacency is the
+    # subsample graph's (a boundary between two superpoints is sampled on both sides)
+    order = _relabel(labels)
+    rank = np.zeros(int(sub_labels.max()) + 1, np.int32)
+    rank[labels] = order
+    return Superpoints(order, _sorted_pairs(rank[adjacency(sub_labels, sub_edges)], int(order.max()) + 1))
+
+
+def cut(
+    xyz: np.ndarray,
+    features: np.ndarray,
+    values: np.ndarray,
+    reg: float,
+    k: int,
+    min_size: int,
+    vertex_weights: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cut pursuit on the kNN graph of `xyz`, small pieces merged: (labels (N,) int32, edges (E, 2))."""
+    from pycut_pursuit.cp_d0_dist import cp_d0_dist
+
+    n = xyz.shape[0]
+    edges = knn_edges(xyz, k)
+    if edges.shape[0] == 0:
+        return np.zeros(n, np.int32), edges
+    weights = edge_weights(xyz, features, edges)
     first_edge = np.searchsorted(edges[:, 0], np.arange(n + 1)).astype(np.uint32)
     comp, _ = cp_d0_dist(
         values.shape[1],
@@ -101,12 +175,147 @@ def compute_superpoints(
         first_edge,
         edges[:, 1].astype(np.uint32),
         edge_weights=(reg * weights).astype(np.float32),
+        vert_weights=None if vertex_weights is None else np.asarray(vertex_weights, np.float32),
         verbose=False,
         max_num_threads=THREADS,
         **CP_OPTIONS,
     )
-    labels = merge_small(comp.astype(np.int64), edges, weights, min_size)
-    return Superpoints(labels, adjacency(labels, edges))
+    return merge_small(comp.astype(np.int64), edges, weights, min_size), edges
+
+
+@dataclass(frozen=True, eq=False)
+class VoxelSample:
+    idx: np.ndarray  # (M,) sorted indices of the sampled points, one per occupied voxel
+    counts: np.ndarray  # (M,) points in each sample's voxel
+    voxel: np.ndarray | None  # (N,) which sample's voxel each point is in (None: not a grid)
+    cells: np.ndarray | None  # (M, 3) integer voxel coordinates of each sample
+
+
+def voxel_sample(xyz: np.ndarray, target: int) -> VoxelSample:
+    """One point per occupied voxel, at most `target` of them (and near it).
+
+    The voxel size is fitted to the target (a surface's occupied voxels grow as 1/size^2); the
+    point kept in a voxel is its lowest-indexed one, so the sample depends on the scan alone.
+    """
+    n = xyz.shape[0]
+    if n <= target:
+        return VoxelSample(np.arange(n), np.ones(n, np.int64), None, None)
+    lo = xyz.min(axis=0)
+    extent = float((xyz.max(axis=0) - lo).max()) or 1.0
+    size = extent / np.sqrt(target)
+    if n > 8 * target:  # fit the size on every k-th point first (each voxel still holds several)
+        size = _fit_voxel_size(xyz[:: n // (4 * target)] - lo, target, size)
+    best = None
+    for _ in range(8):
+        cell = np.floor((xyz - lo) / size).astype(np.int64)
+        dims = cell.max(axis=0) + 1
+        key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+        order, sorted_key = _stable_order(key)
+        is_start = np.r_[True, sorted_key[1:] != sorted_key[:-1]]
+        starts = np.flatnonzero(is_start)
+        if starts.size <= target:
+            best = (order, starts, is_start, cell)
+            if starts.size >= 0.9 * target:
+                break
+            size *= max(np.sqrt(starts.size / target), 0.8)
+        else:
+            size *= max(np.sqrt(starts.size / target), 1.02)
+    if best is None:  # did not get under the target (e.g. a line of points): thin evenly
+        picked = np.linspace(0, n - 1, target).astype(np.int64)
+        return VoxelSample(picked, np.diff(np.r_[picked, n]), None, None)
+    order, starts, is_start, cell = best
+    first, counts = order[starts], np.diff(np.r_[starts, n])  # per voxel, in key order
+    rank = np.argsort(first)  # key order -> index order
+    position = np.empty(rank.size, np.int64)
+    position[rank] = np.arange(rank.size)
+    voxel = np.empty(n, np.int64)
+    voxel[order] = position[np.cumsum(is_start) - 1]
+    return VoxelSample(first[rank], counts[rank], voxel, cell[first[rank]])
+
+
+def _stable_order(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(stable argsort, sorted keys) of non-negative int64 keys: one plain sort of key * n + index
+    (numpy's SIMD sort is ~10x faster than a stable argsort at 2M points)."""
+    n = key.size
+    if n and int(key.max()) < (2**62) // n:
+        packed = np.sort(key * n + np.arange(n, dtype=np.int64))
+        return packed % n, packed // n
+    order = np.argsort(key, kind="stable")
+    return order, key[order]
+
+
+def _fit_voxel_size(xyz: np.ndarray, target: int, size: float) -> float:
+    """A voxel size at which `xyz` (corner at 0) occupies 0.9-1.0 x `target` voxels."""
+    for _ in range(8):
+        cell = np.floor(xyz / size).astype(np.int64)
+        dims = cell.max(axis=0) + 1
+        count = _sorted_unique((cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]).size
+        if 0.9 * target <= count <= target:
+            break
+        size *= float(np.clip(np.sqrt(count / target), 0.8, 1.25)) if count < 0.9 * target else max(np.sqrt(count / target), 1.02)
+    return size
+
+
+def interior_voxels(grid: VoxelSample, labels: np.ndarray) -> np.ndarray:
+    """(M,) True where every occupied voxel of the 26 around a sample's has its label."""
+    cells = grid.cells
+    dims = cells.max(axis=0) + 3  # room for the -1 / +1 neighbours after a shift by one
+    key = lambda c: ((c[:, 0] + 1) * dims[1] + (c[:, 1] + 1)) * dims[2] + (c[:, 2] + 1)  # noqa: E731
+    own = key(cells)
+    order = np.argsort(own)
+    sorted_keys = own[order]
+    interior = np.ones(cells.shape[0], bool)
+    for d in np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"), -1).reshape(-1, 3):
+        if not d.any():
+            continue
+        probe = key(cells + d)
+        at = np.minimum(np.searchsorted(sorted_keys, probe), sorted_keys.size - 1)
+        found = sorted_keys[at] == probe
+        interior &= ~found | (labels[order[at]] == labels)
+    return interior
+
+
+def assign_to_samples(
+    xyz: np.ndarray,
+    values: np.ndarray,
+    sample: np.ndarray,
+    sample_labels: np.ndarray,
+    k: int = ASSIGN_K,
+    points: np.ndarray | None = None,
+) -> np.ndarray:
+    """int32 labels of `points` (default all): each joins the superpoint, among those of its `k`
+    nearest sampled points, whose mean value (normal, color, position: what cut pursuit fitted)
+    is nearest its own.
+
+    Nearest-sample alone would cut straight through a sampled voxel at a color or crease
+    boundary; the fit decides there, while the k nearest samples keep every choice local.
+    A sampled point is its own nearest sample and keeps its label.
+    """
+    points = np.arange(xyz.shape[0]) if points is None else np.asarray(points, np.int64)
+    count = int(sample_labels.max()) + 1
+    sums = np.zeros((count, values.shape[1]), np.float64)
+    np.add.at(sums, sample_labels, values[sample])
+    means = (sums / np.bincount(sample_labels, minlength=count)[:, None]).astype(np.float32)
+    k = min(k, sample.size)
+    labels = np.empty(points.size, np.int32)
+    if not points.size:
+        return labels
+    _, nbr = cKDTree(xyz[sample]).query(xyz[points], k=k, workers=KNN_WORKERS)
+    nbr = nbr.reshape(points.size, k)
+    for start in range(0, points.size, ASSIGN_CHUNK):  # chunks bound the (chunk, k, D) temporary
+        stop = min(start + ASSIGN_CHUNK, points.size)
+        cand = sample_labels[nbr[start:stop]]  # (c, k) candidate superpoints
+        miss = ((means[cand] - values[points[start:stop], None, :]) ** 2).sum(axis=2)
+        miss[:, 0] = np.where(sample[nbr[start:stop, 0]] == points[start:stop], -1.0, miss[:, 0])
+        labels[start:stop] = cand[np.arange(stop - start), miss.argmin(axis=1)]
+    return labels
+
+
+def _sorted_pairs(pairs: np.ndarray, count: int) -> np.ndarray:
+    """Unordered pairs as sorted unique (u < v) rows, int32."""
+    u, v = np.minimum(pairs[:, 0], pairs[:, 1]).astype(np.int64), np.maximum(pairs[:, 0], pairs[:, 1]).astype(np.int64)
+    key = _sorted_unique(u * count + v)
+    return np.stack([key // max(count, 1), key % max(count, 1)], axis=1).astype(np.int32)
 
 
 def _relabel(labels: np.ndarray) -> np.ndarray:

@@ -7,6 +7,8 @@ multi-view aggregation), so they must be exact: a z-buffer over points, not a me
 from __future__ import annotations
 
 import sys
+import threading
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Sequence
 
@@ -14,6 +16,13 @@ import numpy as np
 
 if TYPE_CHECKING:
     from pipeline.scan import Scan
+
+# Torch intra-op threads while rendering on the CPU (None: torch's own choice). The renderer is
+# ~25 small ops per view; on the shared 2-core machine 2 threads spent 2-5x the CPU spinning
+# (10 views of 1M points: 1.24 s CPU on one thread, 2.81 s on two; of 50k: 0.30 vs 1.67 s).
+CPU_THREADS: int | None = 1
+_threads_lock = threading.Lock()
+_threads_users = [0, 0]  # renders in progress, torch's thread count before the first of them
 
 # (elevation, azimuth) in degrees, from the official PartSLIP release.
 OFFICIAL_VIEWS: tuple[tuple[float, float], ...] = (
@@ -109,7 +118,8 @@ def default_radius(xyz: np.ndarray, fov: float = 60.0, distance: float = 2.2, sa
     if n < 2:
         return 0.05
     probe = xyz[np.random.default_rng(0).choice(n, min(sample, n), replace=False)]
-    dist, _ = cKDTree(xyz).query(probe, k=min(9, n))
+    # an unbalanced tree builds 2x faster at 1M points and answers the same exact distances
+    dist, _ = cKDTree(xyz, balanced_tree=False, compact_nodes=False).query(probe, k=min(9, n))
     spacing = np.median(dist[:, -1]) * np.sqrt(np.pi / (dist.shape[1] - 1))  # 1/sqrt(local density)
     focal_ndc = 1.0 / np.tan(np.radians(fov) / 2.0)
     return float(np.clip(1.5 * spacing * focal_ndc / distance, 0.005, 0.05))
@@ -129,6 +139,26 @@ def _low_words(torch, keys):
     """The low 32 bits of int64 keys as int32, without arithmetic (a strided view of the words)."""
     words = keys.contiguous().view(torch.int32)
     return (words[..., 0::2] if sys.byteorder == "little" else words[..., 1::2]).contiguous()
+
+
+@contextmanager
+def _cpu_threads(torch, device):
+    """Render on CPU_THREADS torch threads, restored after the last concurrent render ends."""
+    if CPU_THREADS is None or device.type != "cpu":
+        yield
+        return
+    with _threads_lock:
+        if _threads_users[0] == 0:
+            _threads_users[1] = torch.get_num_threads()
+            torch.set_num_threads(CPU_THREADS)
+        _threads_users[0] += 1
+    try:
+        yield
+    finally:
+        with _threads_lock:
+            _threads_users[0] -= 1
+            if _threads_users[0] == 0:
+                torch.set_num_threads(_threads_users[1])
 
 
 def render_views(
@@ -154,6 +184,11 @@ def render_views(
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     dev = torch.device(device)
+    with _cpu_threads(torch, dev):
+        return _render(torch, dev, scan, angles_arr, size, fov, distance, radius)
+
+
+def _render(torch, dev, scan: Scan, angles_arr: np.ndarray, size: int, fov: float, distance: float, radius: float | None) -> Views:
     n, k = scan.n, angles_arr.shape[0]
     radius = default_radius(scan.xyz, fov, distance) if radius is None else float(radius)
     offsets = torch.as_tensor(_disc_offsets(radius * size / 2.0), device=dev)
@@ -163,37 +198,45 @@ def render_views(
     xyz = torch.as_tensor(scan.xyz, device=dev, dtype=torch.float32)
     rot = torch.as_tensor(poses[:, :3, :3], device=dev, dtype=torch.float32)
     trans = torch.as_tensor(poses[:, :3, 3], device=dev, dtype=torch.float32)
-    cam = torch.einsum("kij,nj->kni", rot, xyz) + trans[:, None, :]  # (K, N, 3)
-    z = cam[..., 2]
-    safe_z = z.clamp_min(1e-6)
-    u = intr[0, 0] * cam[..., 0] / safe_z + intr[0, 2]
-    v = intr[1, 1] * cam[..., 1] / safe_z + intr[1, 2]
-    uv = torch.stack([u, v], dim=-1)
-
     # Packed key: 32 bits of depth above 32 bits of point index; smaller key = nearer point.
     z_near, z_far = max(distance - 1.5, 1e-3), distance + 1.5
-    depth_q = ((z - z_near) / (z_far - z_near)).clamp(0, 1) * (2**31 - 1)
     point = torch.arange(n, device=dev, dtype=torch.int64)
-    key = (depth_q.to(torch.int64) << 32) | point[None, :]  # (K, N)
     # The z-buffer has a border of `reach` pixels, so a disc never needs a bounds check.
     reach = int(offsets.abs().max())
     side = size + 2 * reach
-    col, row = u.floor(), v.floor()
-    keep = (z > 1e-3) & (col >= -reach) & (col < size + reach) & (row >= -reach) & (row < size + reach)
-    view_of = torch.arange(k, device=dev, dtype=torch.int64)[:, None].expand(k, n)
-    flat = (view_of * side + (row.to(torch.int64) + reach)) * side + (col.to(torch.int64) + reach)
-    if not bool(keep.all()):
-        flat, key = flat[keep], key[keep]
-    else:
-        flat, key = flat.reshape(-1), key.reshape(-1)
+    shifts = [dy * side + dx for dy, dx in offsets.tolist() if dy or dx]
     empty = torch.iinfo(torch.int64).max  # its low 32 bits read as int32 are -1: the background index
-    zbuf = torch.full((k * side * side,), empty, dtype=torch.int64, device=dev)
-    shifted = torch.empty_like(flat)
-    for dy, dx in offsets.tolist():
-        torch.add(flat, dy * side + dx, out=shifted)
-        zbuf.scatter_reduce_(0, shifted, key, reduce="amin")
-    zbuf = zbuf.view(k, side, side)[:, reach : reach + size, reach : reach + size]
-    index = _low_words(torch, zbuf)  # (K, H, W) int32 point index, -1 = background
+    uv = torch.empty((k, n, 2), device=dev, dtype=torch.float32)
+    index = torch.empty((k, size, size), device=dev, dtype=torch.int32)
+    # One view at a time: its (N,) temporaries and (side^2,) z-buffer stay in cache, where a
+    # (K, N) batch spent most of its time streaming memory.
+    for i in range(k):
+        cam = xyz @ rot[i].T + trans[i]  # (N, 3)
+        z = cam[:, 2]
+        inv_z = z.clamp_min(1e-6).reciprocal_()
+        u = torch.addcmul(torch.full_like(z, intr[0, 2]), cam[:, 0], inv_z, value=intr[0, 0])
+        v = torch.addcmul(torch.full_like(z, intr[1, 2]), cam[:, 1], inv_z, value=intr[1, 1])
+        uv[i, :, 0], uv[i, :, 1] = u, v
+        depth_q = ((z - z_near) / (z_far - z_near)).clamp_(0, 1).mul_(2**31 - 1)
+        key = (depth_q.to(torch.int64) << 32) | point
+        col, row = u.floor_(), v.floor_()
+        keep = (z > 1e-3) & (col >= -reach) & (col < size + reach) & (row >= -reach) & (row < size + reach)
+        flat = (row.to(torch.int64) + reach) * side + (col.to(torch.int64) + reach)
+        if not bool(keep.all()):
+            flat, key = flat[keep], key[keep]
+        # Points whose center falls in the same pixel cover the same disc of pixels, so only the
+        # nearest of them can win anywhere: one scatter-min over the centers, then only those
+        # winners are splatted (a few per pixel on a dense scan instead of every point per offset).
+        zbuf = torch.full((side * side,), empty, dtype=torch.int64, device=dev)
+        zbuf.scatter_reduce_(0, flat, key, reduce="amin")
+        if shifts:
+            centers = torch.nonzero(zbuf != empty).reshape(-1)
+            winners = zbuf[centers]
+            shifted = torch.empty_like(centers)
+            for shift in shifts:
+                torch.add(centers, shift, out=shifted)
+                zbuf.scatter_reduce_(0, shifted, winners, reduce="amin")
+        index[i] = _low_words(torch, zbuf.view(side, side)[reach : reach + size, reach : reach + size])
 
     # Visible = owns a pixel; background (-1) writes into a spare last column.
     seen = index.reshape(k, -1).to(torch.int64)
@@ -210,7 +253,7 @@ def render_views(
     return Views(
         images=np.ascontiguousarray(images),
         index=index.cpu().numpy(),
-        uv=uv.cpu().numpy().astype(np.float32),
+        uv=uv.cpu().numpy(),
         visible=visible.cpu().numpy(),
         world_to_camera=poses,
         intrinsics=np.repeat(intr[None], k, axis=0),

@@ -1,5 +1,6 @@
 """Scan panel: the project's scans (with new / edited / pushed), Load, Upload, the status line,
-and the scan's orientation (its file's up axis, quarter turns)."""
+and the scan's orientation (its file's up axis, quarter turns), and a progress bar while the
+loaded scan is prepared in the background (superpoints, views)."""
 
 from __future__ import annotations
 
@@ -29,6 +30,8 @@ def build(controller, view) -> None:
         g["up"] = gui.add_dropdown("Up axis", UP_AXES + (TURNED,), initial_value="y",
                                    hint="the axis that points up in the scan's file (z for most scanners and CAD tools)")
         g["rotate"] = gui.add_button_group("Turn 90°", ("X", "Y", "Z"), hint="a quarter turn about the x, y or z axis")
+        g["prepare"] = gui.add_progress_bar(0.0, visible=False, animated=True)
+        g["prepare_stage"] = gui.add_markdown("", visible=False)
 
     def up_chosen() -> None:
         if g["up"].value in UP_AXES:
@@ -61,9 +64,17 @@ def build(controller, view) -> None:
             if not g["scan"].value.endswith(f"({controller.scan_status(view.key)})"):
                 refresh_list(view)
 
+    def progress(view) -> None:
+        fraction, text = view.progress
+        busy = fraction < 1.0
+        g["prepare"].value = 100.0 * fraction
+        g["prepare"].visible = g["prepare_stage"].visible = busy
+        g["prepare_stage"].content = f"Preparing: {text} ({100 * fraction:.0f}%)" if busy else ""
+
     view.on("scans", refresh_list)
     view.on("scan", refresh_list)  # the dropdown names the scan on screen (also after an upload)
     view.on("labels", edited)
     view.on("status", status)
     view.on("scan", orientation)
     view.on("orientation", orientation)
+    view.on("progress", progress)
