@@ -20,8 +20,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--grouping", choices=("boxes", "components"), default="boxes", help="instances from box coverage (default) or connected components"
     )
-    parser.add_argument("--shots", type=_non_negative, default=0, metavar="K", help="few-shot shapes per category given to the detector's tuning")
+    parser.add_argument(
+        "--shots", type=_non_negative, nargs="+", default=[0], metavar="K", help="few-shot shapes per category given to the detector's tuning (several: one row each)"
+    )
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the per-category shuffle behind --shots")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None, metavar="S", help="the protocol: average every K over these draws")
+    parser.add_argument("--train", default=None, metavar="DIR", help="the protocol: draw the few-shot shapes from DIR, test on every shape of --data")
+    parser.add_argument("--split", choices=("dev",), default=None, help="the protocol on the fixed dev split (pipeline/data/dev_split.json) of --data")
     parser.add_argument("--limit", type=_positive, default=None, metavar="N", help="evaluate at most N shapes per category (quick runs)")
     parser.add_argument("--json", default=None, metavar="FILE", help="also write the scores as JSON")
 
@@ -48,9 +53,33 @@ def run(args: argparse.Namespace) -> int:
 
     detector = load_detector(args.detector)
     options = LiftOptions(method=args.lifting, grouping=args.grouping)
-    (report,) = evaluate(args.data, detector, [options], shots=args.shots, seed=args.seed, limit=args.limit)
-    print(f"shots {args.shots}" + (f" (seed {args.seed})" if args.shots else ""))
+    if args.train or args.split or args.seeds or len(args.shots) > 1:
+        return _protocol(args, detector, options)
+    (shots,) = args.shots
+    (report,) = evaluate(args.data, detector, [options], shots=shots, seed=args.seed, limit=args.limit)
+    print(f"shots {shots}" + (f" (seed {args.seed})" if shots else ""))
     print(format_report(report))
     if args.json:
         atomic_write_bytes(args.json, json.dumps(report.to_json(), indent=1).encode())
+    return 0
+
+
+def _protocol(args: argparse.Namespace, detector, options) -> int:
+    """Few-shot from --train (or the dev split's training pool), every test shape of --data."""
+    from pathlib import Path
+
+    from pipeline.atomic import atomic_write_bytes
+    from pipeline.errors import ScanError
+    from pipeline.protocol import format_grid, load_dev_split, pools, run_protocol
+
+    if 0 in args.shots:
+        raise ScanError("--shots 0 has nothing to draw for the protocol; give K >= 1 (or drop --train/--split/--seeds)")
+    if not args.train and not args.split:
+        raise ScanError("the protocol needs --train DIR (shapes to draw from) or --split dev; without them --shots takes one K")
+    data = Path(args.data)
+    train, test = pools(Path(args.train) if args.train else data, data, load_dev_split() if args.split else None)
+    grid = run_protocol(train, test, detector, args.shots, args.seeds or [args.seed], options, limit=args.limit)
+    print(format_grid(grid))
+    if args.json:
+        atomic_write_bytes(args.json, json.dumps(grid.to_json(), indent=1).encode())
     return 0
