@@ -161,6 +161,27 @@ def _is_busy(exc: sqlite3.OperationalError) -> bool:
     return "locked" in text or "busy" in text
 
 
+@dataclass(frozen=True, eq=False)
+class StoredScan(Scan):
+    """A shape loaded from the store: a Scan plus which points' labels the user confirmed."""
+
+    confirmed: np.ndarray | None = None  # (N,) bool, None = every label confirmed
+
+
+def _read_confirmed(path: Path, n: int, what: str, hint: str) -> np.ndarray | None:
+    """The label file's optional confirmed mask (files written before it have none: all confirmed)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "confirmed" not in z.files:
+                return None
+            mask = z["confirmed"]
+    except (OSError, ValueError) as exc:
+        raise ScanError(f"{path}: unreadable {what} ({exc}); {hint}") from None
+    if mask.shape != (n,) or mask.dtype != bool:
+        raise ScanError(f"{path}: {what} has a confirmed mask of {mask.dtype} {mask.shape} for {n} points; {hint}")
+    return mask
+
+
 class Store:
     """The few-shot store of one project folder. Safe to share between threads of one process."""
 
@@ -274,11 +295,17 @@ class Store:
 
     # ------------------------------------------------------------ shapes
 
-    def push(self, scan: Scan, category: str | None = None, source: str | None = None, who: str | None = None) -> int:
+    def push(
+        self, scan: Scan, category: str | None = None, source: str | None = None, who: str | None = None,
+        confirmed: np.ndarray | None = None,
+    ) -> int:
         """Store a labeled scan and enqueue tuning for its category; returns the shape id.
 
         A push with the source of a stored shape replaces its labels (a new revision; the old
-        revision's files and row stay as history).
+        revision's files and row stay as history). `confirmed` (N,) bool marks the points whose
+        label the user set or confirmed (None: all of them); it is saved in the label file and
+        handed back by `load_shape` (`StoredScan.confirmed`), so tuning can weigh them more and
+        not teach the unconfirmed rest as "other".
         """
         category = check_category(category or scan.category or "")
         source = source if source is not None else (scan.source or None)
@@ -292,11 +319,17 @@ class Store:
         ins = np.asarray(scan.ins, np.int32)
         if sem.min(initial=-1) < -1 or sem.max(initial=-1) >= len(parts) or ins.min(initial=-1) < -1:
             raise ScanError(f"{scan.source or 'scan'}: semantic labels must lie in -1..{len(parts) - 1} and instance ids be >= -1")
+        extra = {}
+        if confirmed is not None:
+            confirmed = np.asarray(confirmed)
+            if confirmed.shape != (scan.n,) or confirmed.dtype != bool:
+                raise ScanError(f"{scan.source or 'scan'}: the confirmed mask must be {scan.n} booleans, one per point (got {confirmed.dtype} {confirmed.shape})")
+            extra["confirmed"] = confirmed
         who = who or _user()
 
         scan_rel = self._write_scan(scan)
         label_rel = f"labels/l-{uuid.uuid4().hex}.npz"
-        atomic_save_npz(self.folder / label_rel, sem=sem, ins=ins, parts=np.array(parts, dtype=str))
+        atomic_save_npz(self.folder / label_rel, sem=sem, ins=ins, parts=np.array(parts, dtype=str), **extra)
 
         def insert(db: sqlite_utils.Database) -> int:
             stamp = now_iso()
@@ -405,7 +438,9 @@ class Store:
         sem = labels["sem"].astype(np.int64)
         if sem.min(initial=-1) < -1 or sem.max(initial=-1) >= len(own_parts):
             raise ScanError(f"{label_path}: label file of stored shape {info.id} has labels outside its part list; {hint}")
-        return Scan(
+        confirmed = _read_confirmed(label_path, n, f"label file of stored shape {info.id}", hint)
+        return StoredScan(
+            confirmed=confirmed,
             xyz=points["xyz"].astype(np.float32),
             rgb=points["rgb"].astype(np.uint8),
             normal=points["normal"].astype(np.float32),

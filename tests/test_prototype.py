@@ -138,3 +138,58 @@ def test_tuning_reuses_a_stored_shapes_samples(monkeypatch):
     relabeled = replace(shape, sem=np.where(shape.sem == 0, 1, shape.sem).astype(np.int32))
     monkeypatch.undo()
     assert not np.array_equal(prototype.cached_samples(relabeled, shape.parts)[1], first[1])
+
+
+def _box(rng, lo, hi, n):
+    """n points on the surface of the axis-aligned box lo..hi, with outward normals."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    face = rng.integers(0, 6, n)
+    axis, side = face // 2, face % 2
+    p = rng.uniform(lo, hi, (n, 3))
+    p[np.arange(n), axis] = np.where(side == 1, hi[axis], lo[axis])
+    normal = np.zeros((n, 3))
+    normal[np.arange(n), axis] = np.where(side == 1, 1.0, -1.0)
+    return p, normal
+
+
+def two_doors(seed: int, points: int = 4000):
+    """A cabinet body (other) with two touching doors on its front (one part, two instances)."""
+    from pipeline.scan import make_scan
+
+    rng = np.random.default_rng(seed)
+    w, h = 0.5 + 0.1 * rng.random(), 0.7 + 0.1 * rng.random()
+    body, nb = _box(rng, (-w, -h, -0.3), (w, h, 0.3), points // 2)
+    left, nl = _box(rng, (-w, -h, 0.3), (-0.005, h, 0.34), points // 4)  # a 1 cm seam, as between real doors
+    right, nr = _box(rng, (0.005, -h, 0.3), (w, h, 0.34), points // 4)
+    xyz = np.concatenate([body, left, right]).astype(np.float32)
+    normal = np.concatenate([nb, nl, nr]).astype(np.float32)
+    sem = np.r_[np.full(len(body), -1), np.zeros(len(left) + len(right))].astype(np.int32)
+    ins = np.r_[np.full(len(body), -1), np.zeros(len(left)), np.ones(len(right))].astype(np.int32)
+    rgb = np.full((len(xyz), 3), 180, np.uint8)
+    return replace(make_scan(xyz, rgb, normal, sem, ins, source=f"two_doors_{seed}"), parts=("door",), category="Cabinet")
+
+
+def test_two_touching_boxes_of_one_part_give_two_instances():
+    from pipeline.instances import group
+    from pipeline.scene import Scene
+
+    train = [two_doors(s) for s in (0, 1, 2)]
+    detector = PrototypeDetector(epochs=200)
+    prompt = detector.tune(train, ["door"])
+    assert "edge_w0" in prompt.tensors  # the shapes had adjacent same-part instances to learn from
+    test = two_doors(9)
+    scene = Scene(scan=test, views=None, superpoints=compute_superpoints(test))
+    seg = detector.segment(scene, ["door"], prompt)
+    size = np.bincount(seg.ins[seg.ins >= 0], minlength=len(seg.instance_part))
+    big = (seg.instance_part == 0) & (size > 0.2 * (test.sem == 0).sum())  # not stray misclassified bits
+    assert big.sum() == 2, f"{big.sum()} door-sized instances, want 2"
+    for truth in (0, 1):  # each true door is (mostly) one predicted instance, a different one each
+        own = seg.ins[(test.ins == truth) & (seg.sem == 0)]
+        assert own.size and (own == np.bincount(own).argmax()).mean() > 0.9
+    left = np.bincount(seg.ins[(test.ins == 0) & (seg.sem == 0)]).argmax()
+    right = np.bincount(seg.ins[(test.ins == 1) & (seg.sem == 0)]).argmax()
+    assert left != right
+    # without the edge classifier the same prediction joins the two doors (connected components)
+    pred = np.full(scene.superpoints.count, -1)
+    pred[np.unique(scene.superpoints.labels[seg.sem == 0])] = 0
+    assert len(np.unique(group(scene.superpoints, pred)[pred >= 0])) == 1

@@ -32,6 +32,8 @@ from scipy.sparse.csgraph import connected_components
 from pipeline.detections import Detections
 from pipeline.detectors.base import Progress, Prompt
 from pipeline.errors import DetectorError
+from pipeline.features import Moments, features, moments
+from pipeline.instances import edge_features, edge_samples, group, instance_targets
 from pipeline.segmentation import Segmentation
 from pipeline.superpoints import Superpoints, compute_superpoints, majority
 
@@ -45,52 +47,8 @@ NO_PROMPT = "no labeled shapes for this category yet: label one and push it"
 
 
 def superpoint_features(scan: Scan, sp: Superpoints) -> np.ndarray:
-    """(S, D) float32 descriptors of each superpoint, in the object's frame (y up, as PartNet)."""
-    labels, s = sp.labels, sp.count
-    xyz = scan.xyz.astype(np.float64)
-    lo, hi = xyz.min(axis=0), xyz.max(axis=0)
-    half = np.maximum((hi - lo) / 2, 1e-6)
-    rel = (xyz - (lo + hi) / 2) / half  # in [-1, 1] per axis
-    cnt = np.maximum(np.bincount(labels, minlength=s), 1).astype(np.float64)
-
-    def mean(a: np.ndarray) -> np.ndarray:
-        return np.stack([np.bincount(labels, weights=a[:, i], minlength=s) for i in range(a.shape[1])], axis=1) / cnt[:, None]
-
-    pos = mean(rel)
-    second = mean(np.einsum("ni,nj->nij", rel, rel).reshape(-1, 9)).reshape(s, 3, 3)
-    cov = second - np.einsum("si,sj->sij", pos, pos)
-    val, vec = np.linalg.eigh(cov)  # ascending
-    val = np.sqrt(np.clip(val[:, ::-1], 0, None))  # spreads, largest first
-    top = np.maximum(val[:, 0], 1e-9)
-    shape = np.stack([(val[:, 0] - val[:, 1]) / top, (val[:, 1] - val[:, 2]) / top, val[:, 2] / top], axis=1)
-    axis_main, axis_normal = np.abs(vec[:, :, 2]), np.abs(vec[:, :, 0])
-    normal = mean(scan.normal.astype(np.float64))
-    flat = np.linalg.norm(normal, axis=1, keepdims=True)
-    # context: neighbours' size-weighted mean position and normal; a handle differs from its door
-    e = sp.edges.astype(np.int64)
-    if e.size:
-        adj = sparse.coo_matrix((np.r_[cnt[e[:, 1]], cnt[e[:, 0]]], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(s, s)).tocsr()
-        wsum = np.asarray(adj.sum(axis=1)).ravel()
-        local = np.hstack([pos, normal])
-        around = np.where(wsum[:, None] > 0, adj @ local / np.maximum(wsum, 1e-12)[:, None], local)
-        degree = np.diff(adj.indptr).astype(np.float64)
-    else:
-        around, degree = np.hstack([pos, normal]), np.zeros(s)
-    border = 1.0 - np.abs(pos).max(axis=1, keepdims=True)  # 0 on the object's bounding box
-    height = (pos[:, 1:2] + 1) / 2
-    size = np.log(cnt / scan.n)[:, None]
-    return np.hstack(
-        [
-            pos, np.abs(pos), height, border, size, val, shape, axis_main, axis_normal,
-            normal, flat, around, np.log1p(degree)[:, None],
-        ]
-    ).astype(np.float32)
-
-
-def _mirror(scan: Scan) -> Scan:
-    """The scan mirrored left-right (x), a free extra training shape: parts are mostly symmetric."""
-    flip = np.array([-1.0, 1.0, 1.0], np.float32)
-    return replace(scan, xyz=scan.xyz * flip, normal=scan.normal * flip)
+    """(S, D) float32 descriptors of each superpoint in the scan's own frame (`pipeline.features`)."""
+    return features(moments(scan, sp))
 
 
 def _remap(shape: Scan, parts: Sequence[str]) -> np.ndarray:
@@ -122,29 +80,58 @@ def _one_blas_thread():
         getattr(lib, names[1])(before)
 
 
-def shape_samples(shape: Scan, sp: Superpoints, parts: Sequence[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Training rows of one labeled shape and its mirror: features, class (0 = other), weight.
+def shape_samples(shape: Scan, sp: Superpoints, parts: Sequence[str]) -> tuple[np.ndarray, ...]:
+    """Training rows of one labeled shape and its mirror: features, class (0 = other), weight;
+    the shape's principal axes (for `orient`); and the edge rows (features, 1 = same instance)
+    of `pipeline.instances`.
 
     A superpoint's class is its points' majority part; its weight grows with the square root of
-    its size, so big parts count more (as in mIoU) without drowning the small ones.
+    its size, so big parts count more (as in mIoU) without drowning the small ones. With a
+    confirmed mask (`pipeline.store.StoredScan.confirmed`), a superpoint mostly of unconfirmed
+    points weighs UNCONFIRMED of a confirmed one when it carries a part (a proposal the user let
+    stand) and nothing when it is "other" (the user may never have looked at it); its edges
+    teach no instance boundaries.
     """
-    target = majority(sp.labels, _remap(shape, parts), sp.count) + 1
+    sem = _remap(shape, parts)
+    ins = np.asarray(shape.ins if shape.ins is not None else np.zeros(shape.n), np.int64)
+    part, key = instance_targets(sp, sem, ins)
+    target = part + 1
     weight = np.sqrt(np.bincount(sp.labels, minlength=sp.count) / shape.n * 1000.0)
-    x = np.concatenate([superpoint_features(v, sp) for v in (shape, _mirror(shape))])
-    return x, np.tile(target, 2).astype(np.int64), np.tile(weight, 2).astype(np.float32)
+    sure = confirmed_superpoints(shape, sp)
+    weight = weight * np.where(sure, 1.0, np.where(part >= 0, UNCONFIRMED, 0.0))
+    m = moments(shape, sp)
+    views = [features(m), features(m, mirror=True)]  # the mirror: parts are mostly symmetric
+    edges = [edge_samples(v, sp, np.where(sure, part, -1), key, len(parts)) for v in views]
+    return (
+        np.concatenate(views), np.tile(target, 2).astype(np.int64), np.tile(weight, 2).astype(np.float32), scan_axes(m),
+        np.concatenate([e[0] for e in edges]), np.concatenate([e[1] for e in edges]),
+    )
 
 
-_SAMPLES: OrderedDict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
+UNCONFIRMED = 0.3  # weight of a superpoint whose part the user left as proposed, against a confirmed one
+
+
+def confirmed_superpoints(shape: Scan, sp: Superpoints) -> np.ndarray:
+    """(S,) bool: most of the superpoint's points are confirmed (all, without a mask)."""
+    mask = getattr(shape, "confirmed", None)
+    if mask is None or np.shape(mask) != (shape.n,):
+        return np.ones(sp.count, bool)
+    share = np.bincount(sp.labels, weights=np.asarray(mask, np.float64), minlength=sp.count)
+    return share >= 0.5 * np.maximum(np.bincount(sp.labels, minlength=sp.count), 1)
+
+
+_SAMPLES: OrderedDict[str, tuple[np.ndarray, ...]] = OrderedDict()
 CACHE_SHAPES = 256  # a category's store; a long-running worker re-tunes on every push
 
 
-def cached_samples(shape: Scan, parts: Sequence[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def cached_samples(shape: Scan, parts: Sequence[str]) -> tuple[np.ndarray, ...]:
     """`shape_samples` over the shape's superpoints, remembered by content: every push re-tunes
     on the whole store, and recomputing every stored shape's superpoints made each tuning job
     grow by ~4 s per stored shape."""
     digest = hashlib.sha1(repr(tuple(parts)).encode())
-    for a in (shape.xyz, shape.normal, shape.rgb, shape.sem):
-        digest.update(np.ascontiguousarray(a).tobytes())
+    mask = getattr(shape, "confirmed", None)
+    for a in (shape.xyz, shape.normal, shape.rgb, shape.sem, shape.ins, mask):
+        digest.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
     key = digest.hexdigest()
     if key in _SAMPLES:
         _SAMPLES.move_to_end(key)
@@ -166,18 +153,93 @@ def _forward(tensors: dict[str, np.ndarray], x: np.ndarray) -> np.ndarray:
     return z / z.sum(axis=1, keepdims=True)
 
 
+ORIENT_COLUMNS = np.r_[0:3, 6, 8, 15:24, 25:31]  # the descriptors that change with the scan's rotation (and size)
+ORIENT_ROWS = 1200  # training superpoints kept in the prompt to score candidate rotations
+ORIENT_MARGIN = 0.85  # another rotation must look at least this much closer to the stored shapes than the scan as it lies
+
+
+def scan_axes(m: Moments) -> np.ndarray:
+    """(3, 3) principal directions of the whole scan (rows, largest spread first), from the moments."""
+    w = m.count / m.count.sum()
+    g = w @ m.mean
+    d = m.mean - g
+    cov = np.einsum("s,sij->ij", w, m.cov) + np.einsum("s,si,sj->ij", w, d, d)
+    _, vec = np.linalg.eigh(cov)
+    axes = vec[:, ::-1].T.copy()
+    if np.linalg.det(axes) < 0:
+        axes[2] *= -1
+    return axes
+
+
+def orient(tensors: dict[str, np.ndarray], m: Moments) -> tuple[np.ndarray, float]:
+    """The rotation R that brings the scan into the stored shapes' frame, and its score.
+
+    Candidates: the 24 axis-aligned rotations (z-up and other exports) and the 24 per stored
+    shape that map the scan's principal axes onto that shape's (any rotation). Each is scored by
+    how far the scan's superpoint descriptors under it lie from the stored shapes' (size-weighted
+    mean distance to the nearest stored superpoint): only the right frame puts lids on top and
+    handles on fronts like the stored shapes. The scan keeps its own frame unless another
+    rotation scores clearly better (ORIENT_MARGIN)."""
+    if "orient_x" not in tensors:
+        return np.eye(3), 0.0
+    from pipeline.canonical import CUBE
+
+    ref = tensors["orient_x"].astype(np.float64)
+    mu, sd = tensors["mean"][ORIENT_COLUMNS], tensors["std"][ORIENT_COLUMNS]
+    own = scan_axes(m)
+    cands = [np.eye(3)[None], CUBE] + [np.einsum("ji,cjk,kl->cil", axes, CUBE, own) for axes in tensors["axes"]]
+    cands = np.concatenate(cands)
+    weight = np.sqrt(m.count)
+    weight = weight / weight.sum()
+    ref_sq = (ref * ref).sum(axis=1)
+    scores = np.empty(len(cands))
+    for i, rot in enumerate(cands):
+        x = (features(m, rot)[:, ORIENT_COLUMNS] - mu) / sd
+        d2 = (x * x).sum(axis=1)[:, None] + ref_sq[None, :] - 2.0 * x @ ref.T
+        scores[i] = weight @ np.sqrt(np.maximum(d2.min(axis=1), 0))
+    best = int(np.argmin(scores))
+    if scores[best] >= ORIENT_MARGIN * scores[0]:
+        return np.eye(3), float(scores[0])
+    return cands[best], float(scores[best])
+
+
 def classify(prompt: Prompt, scan: Scan, sp: Superpoints, parts: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-    """Each superpoint's index into `parts` (-1 = other) and its probability.
+    """Each superpoint's index into `parts` (-1 = other) and its probability (see `predict`)."""
+    pred, conf, _ = predict(prompt, scan, sp, parts)
+    return pred, conf
+
+
+def predict(prompt: Prompt, scan: Scan, sp: Superpoints, parts: Sequence[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each superpoint's index into `parts` (-1 = other) and its probability, in the scan's
+    canonical frame (`orient`).
 
     The prompt's parts are matched by name; its parts not asked for count as other, and asked
     parts it never saw get probability 0.
     """
     known = list(prompt.meta.get("parts", []))
-    probs = _forward(prompt.tensors, superpoint_features(scan, sp))
+    m = moments(scan, sp)
+    rot, _ = orient(prompt.tensors, m)
+    x = features(m, rot)
+    probs = _forward(prompt.tensors, x)
     cols = [known.index(p) + 1 if p in known else -1 for p in parts]
     asked = np.stack([probs[:, c] if c >= 0 else np.zeros(sp.count) for c in cols], axis=1)
     full = np.hstack([1.0 - asked.sum(axis=1, keepdims=True), asked])
-    return full.argmax(axis=1) - 1, full.max(axis=1)
+    return full.argmax(axis=1) - 1, full.max(axis=1), x
+
+
+def split_instances(prompt: Prompt, sp: Superpoints, pred: np.ndarray, x: np.ndarray, parts: Sequence[str]) -> np.ndarray:
+    """(S,) instance ids: same-part superpoints grouped by the prompt's edge classifier (when it
+    learned one: the stored shapes had adjacent instances of one part), else connected."""
+    t = prompt.tensors
+    if "edge_w0" not in t or not sp.edges.size:
+        return group(sp, pred)
+    known = list(prompt.meta.get("parts", []))
+    lookup = np.array([known.index(p) if p in known else len(known) for p in parts] + [len(known)])
+    part = lookup[np.where(pred >= 0, pred, len(parts))]
+    part = np.where(pred >= 0, part, -1)
+    edge = {k[5:]: v for k, v in t.items() if k.startswith("edge_")}
+    same = _forward(edge, edge_features(x, sp.edges.astype(np.int64), part, len(known)))[:, 1]
+    return group(sp, pred, same)
 
 
 @dataclass(frozen=True)
@@ -198,12 +260,20 @@ class PrototypeDetector:
             if progress:
                 progress(0.8 * i / len(labeled), f"superpoints of shape {i + 1}/{len(labeled)}")
             samples.append(cached_samples(shape, parts))
-        x, y, w = (np.concatenate(a) for a in zip(*samples))
+        x, y, w = (np.concatenate(a) for a in list(zip(*samples))[:3])
         if progress:
             progress(0.8, f"fitting the classifier on {len(x)} superpoints")
         start = time.perf_counter()
         with _one_blas_thread():
             tensors, losses = self._fit(x, y, w, len(parts) + 1, progress)
+        ex, ey = (np.concatenate(a) for a in list(zip(*samples))[4:6])
+        if ey.size and 0 < ey.sum() < ey.size:  # adjacent instances of one part exist to learn from
+            with _one_blas_thread():
+                edge, _ = replace(self, hidden=32, epochs=200)._fit(ex, ey, np.ones(len(ey), np.float32), 2)
+            tensors.update({f"edge_{k}": v for k, v in edge.items()})
+        rows = np.random.default_rng(self.seed).permutation(len(x))[:ORIENT_ROWS]
+        tensors["orient_x"] = ((x[rows][:, ORIENT_COLUMNS] - tensors["mean"][ORIENT_COLUMNS]) / tensors["std"][ORIENT_COLUMNS]).astype(np.float32)
+        tensors["axes"] = np.stack([a[3] for a in samples[:4]]).astype(np.float32)
         if progress:
             progress(1.0, "done")
         meta = {
@@ -274,8 +344,8 @@ class PrototypeDetector:
         sp = scene.superpoints
         if sp.count == 0 or not parts:
             return Detections.empty(parts)
-        pred, conf = classify(prompt, scene.scan, sp, parts)
-        inst = instances(sp, pred)
+        pred, conf, x = predict(prompt, scene.scan, sp, parts)
+        inst = split_instances(prompt, sp, pred, x, parts)
         return instance_detections(scene, sp, inst, pred, conf, parts)
 
     def segment(self, scene: Scene, parts: Sequence[str], prompt: Prompt | None = None) -> Segmentation:
@@ -291,8 +361,8 @@ class PrototypeDetector:
         if sp.count == 0 or not parts:
             empty = np.zeros(0, np.int32)
             return Segmentation(np.full(n, -1, np.int32), np.full(n, -1, np.int32), empty, empty.astype(np.float32), parts)
-        pred, conf = classify(prompt, scene.scan, sp, parts)
-        inst = instances(sp, pred)
+        pred, conf, x = predict(prompt, scene.scan, sp, parts)
+        inst = split_instances(prompt, sp, pred, x, parts)
         count = int(inst.max()) + 1 if inst.size else 0
         size = np.bincount(sp.labels, minlength=sp.count).astype(np.float64)
         labeled = inst >= 0

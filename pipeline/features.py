@@ -1,0 +1,94 @@
+"""Superpoint descriptors of the prototype detector, under any rotation of the scan, from moments.
+
+Each superpoint is described by where it sits in the object (position relative to the object's
+bounding box, height), its size and PCA shape, its mean normal and what its neighbours look like
+(no colors: a part's color belongs to one object, not to the part). Everything but the bounding
+box is a function of per-superpoint raw moments (count, mean, covariance, mean normal), so the
+descriptors of the scan under R are cheap for many candidate rotations R: that is how the
+detector picks the scan's canonical frame (`pipeline.detectors.prototype.orient`).
+
+Normals are flipped to point away from the centroid first, so given normals (which may face
+either way on a CAD mesh) and the loader's estimated ones (oriented that way) describe alike.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+from scipy.spatial import ConvexHull, QhullError
+
+from pipeline.scan import Scan
+from pipeline.superpoints import Superpoints
+
+
+@dataclass(frozen=True, eq=False)
+class Moments:
+    count: np.ndarray  # (S,) points per superpoint
+    mean: np.ndarray  # (S, 3) mean xyz
+    cov: np.ndarray  # (S, 3, 3) covariance of xyz
+    normal: np.ndarray  # (S, 3) mean outward normal
+    hull: np.ndarray  # (H, 3) points whose bounding box is the scan's under any rotation
+    adjacency: sparse.csr_matrix  # (S, S) neighbour weights (the neighbour's size)
+    n: int  # points in the scan
+
+
+def _hull_points(xyz: np.ndarray) -> np.ndarray:
+    try:
+        return xyz[ConvexHull(xyz).vertices]
+    except (QhullError, ValueError):
+        return xyz
+
+
+def moments(scan: Scan, sp: Superpoints) -> Moments:
+    """The rotation-free part of the descriptors (one pass over the points)."""
+    labels, s = sp.labels, sp.count
+    xyz = scan.xyz.astype(np.float64)
+    cnt = np.maximum(np.bincount(labels, minlength=s), 1).astype(np.float64)
+
+    def mean(a: np.ndarray) -> np.ndarray:
+        return np.stack([np.bincount(labels, weights=a[:, i], minlength=s) for i in range(a.shape[1])], axis=1) / cnt[:, None]
+
+    centred = xyz - xyz.mean(axis=0)
+    mu = mean(xyz)
+    local = xyz - mu[labels]
+    cov = mean(np.einsum("ni,nj->nij", local, local).reshape(-1, 9)).reshape(s, 3, 3)
+    normal = scan.normal.astype(np.float64)
+    normal = normal * np.where(np.einsum("ni,ni->n", normal, centred) < 0, -1.0, 1.0)[:, None]
+    e = sp.edges.astype(np.int64)
+    adj = sparse.coo_matrix((np.r_[cnt[e[:, 1]], cnt[e[:, 0]]], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(s, s)).tocsr()
+    return Moments(cnt, mu, cov, mean(normal), _hull_points(xyz), adj, scan.n)
+
+
+def features(m: Moments, rot: np.ndarray | None = None, mirror: bool = False) -> np.ndarray:
+    """(S, D) float32 descriptors of the scan rotated by `rot` (then mirrored in x when asked),
+    in that frame's axes (the detector's frame is y up, as PartNet)."""
+    r = np.eye(3) if rot is None else np.asarray(rot, np.float64)
+    if mirror:
+        r = np.diag([-1.0, 1.0, 1.0]) @ r
+    hull = m.hull @ r.T
+    lo, hi = hull.min(axis=0), hull.max(axis=0)
+    half = np.maximum((hi - lo) / 2, 1e-6)
+    pos = (m.mean @ r.T - (lo + hi) / 2) / half  # in [-1, 1] per axis
+    scaled = r / half[:, None]
+    cov = np.einsum("ij,sjk,lk->sil", scaled, m.cov, scaled)
+    val, vec = np.linalg.eigh(cov)  # ascending
+    val = np.sqrt(np.clip(val[:, ::-1], 0, None))  # spreads, largest first
+    top = np.maximum(val[:, 0], 1e-9)
+    shape = np.stack([(val[:, 0] - val[:, 1]) / top, (val[:, 1] - val[:, 2]) / top, val[:, 2] / top], axis=1)
+    axis_main, axis_normal = np.abs(vec[:, :, 2]), np.abs(vec[:, :, 0])
+    normal = m.normal @ r.T
+    flat = np.linalg.norm(normal, axis=1, keepdims=True)
+    # context: neighbours' size-weighted mean position and normal; a handle differs from its door
+    adj = m.adjacency
+    wsum = np.asarray(adj.sum(axis=1)).ravel()
+    local = np.hstack([pos, normal])
+    around = np.where(wsum[:, None] > 0, adj @ local / np.maximum(wsum, 1e-12)[:, None], local)
+    degree = np.diff(adj.indptr).astype(np.float64)
+    border = 1.0 - np.abs(pos).max(axis=1, keepdims=True)  # 0 on the object's bounding box
+    height = (pos[:, 1:2] + 1) / 2
+    size = np.log(m.count / m.n)[:, None]
+    return np.hstack(
+        [pos, np.abs(pos), height, border, size, val, shape, axis_main, axis_normal, normal, flat, around, np.log1p(degree)[:, None]]
+    ).astype(np.float32)

@@ -1,0 +1,84 @@
+"""Instances apart: which adjacent same-part superpoints belong to one part instance.
+
+Connected components of same-part superpoints join two doors of a cabinet or legs that touch a
+stretcher into one instance, and mAP50 counts each such join as a miss. An edge classifier trained
+on the stored shapes' own instance boundaries (issue 11, item 4) says, for every edge between two
+superpoints of one part, whether both lie in one instance; superpoints are then merged by average
+linkage (the pair of groups whose edges say "same" most on average first, while that mean is over
+one half), so one wrongly "same" edge does not join two doors the way a connected component does.
+
+An edge is described by where its two superpoints sit relative to each other and to the object's
+mid-planes (doors meet at x = 0), how their normals and sizes differ, and the part.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.superpoints import Superpoints, majority
+
+POS, SIZE, NORMAL = slice(0, 3), 8, slice(21, 24)  # columns of pipeline.features.features
+SAME = 0.5  # average-linkage threshold on P(same instance)
+
+
+def edge_features(x: np.ndarray, edges: np.ndarray, part: np.ndarray, parts: int) -> np.ndarray:
+    """(E, F) float32 symmetric descriptors of edges (u, v) between superpoints of `part` (index >= 0)."""
+    u, v = edges[:, 0], edges[:, 1]
+    pu, pv = x[u, POS], x[v, POS]
+    nu, nv = x[u, NORMAL], x[v, NORMAL]
+    su, sv = x[u, SIZE], x[v, SIZE]
+    onehot = np.eye(parts + 1)[np.clip(part[u], 0, parts)]
+    return np.hstack(
+        [
+            np.abs(pu - pv), pu * pv, np.abs(pu + pv) / 2, (nu * nv).sum(axis=1, keepdims=True),
+            np.abs(su - sv)[:, None], np.maximum(su, sv)[:, None], onehot,
+        ]
+    ).astype(np.float32)
+
+
+def instance_targets(sp: Superpoints, sem: np.ndarray, ins: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(S,) majority part (-1 other) and majority instance key per superpoint of a labeled shape."""
+    key = np.where(sem >= 0, sem.astype(np.int64) * 100_003 + np.maximum(ins, 0), -1)
+    return majority(sp.labels, sem, sp.count), majority(sp.labels, key, sp.count)
+
+
+def edge_samples(x: np.ndarray, sp: Superpoints, part: np.ndarray, key: np.ndarray, parts: int) -> tuple[np.ndarray, np.ndarray]:
+    """Training rows: every edge between two superpoints of one part; class 1 = one instance."""
+    e = sp.edges.astype(np.int64)
+    keep = (part[e[:, 0]] >= 0) & (part[e[:, 0]] == part[e[:, 1]]) if e.size else np.zeros(0, bool)
+    e = e[keep]
+    return edge_features(x, e, part, parts), (key[e[:, 0]] == key[e[:, 1]]).astype(np.int64)
+
+
+def group(sp: Superpoints, pred: np.ndarray, same: np.ndarray | None = None) -> np.ndarray:
+    """(S,) instance id per superpoint, -1 for other. `same` is P(same instance) per edge of
+    sp.edges (None: every same-part edge joins, i.e. connected components)."""
+    e = sp.edges.astype(np.int64)
+    ok = (pred[e[:, 0]] >= 0) & (pred[e[:, 0]] == pred[e[:, 1]]) if e.size else np.zeros(0, bool)
+    p = np.ones(len(e)) if same is None else np.asarray(same, np.float64)
+    e, p = e[ok], p[ok]
+    root = np.arange(sp.count)
+    # links between groups: (a, b) -> [sum of P(same), edge count]
+    links: dict[tuple[int, int], list[float]] = {}
+    for (a, b), q in zip(e.tolist(), p.tolist()):
+        link = links.setdefault((a, b) if a < b else (b, a), [0.0, 0.0])
+        link[0] += q
+        link[1] += 1
+    members = {i: [i] for i in range(sp.count)}
+    while links:
+        (a, b), (total, count) = max(links.items(), key=lambda kv: kv[1][0] / kv[1][1])
+        if total / count <= SAME:
+            break
+        # merge b into a; b's links move to a, summed
+        del links[(a, b)]
+        for key in [k for k in links if b in k]:
+            total_k, count_k = links.pop(key)
+            other = key[0] if key[1] == b else key[1]
+            merged = links.setdefault((a, other) if a < other else (other, a), [0.0, 0.0])
+            merged[0] += total_k
+            merged[1] += count_k
+        root[members[b]] = a
+        members[a] += members.pop(b)
+    ids, inverse = np.unique(np.where(pred >= 0, root, -1), return_inverse=True)
+    out = inverse.ravel() - (1 if ids.size and ids[0] == -1 else 0)
+    return np.where(pred >= 0, out, -1)
