@@ -7,12 +7,14 @@ box is a function of per-superpoint raw moments (count, mean, covariance, mean n
 descriptors of the scan under R are cheap for many candidate rotations R: that is how the
 detector picks the scan's canonical frame (`pipeline.detectors.prototype.orient`).
 
-Normals are flipped to point away from the centroid first, so given normals (which may face
-either way on a CAD mesh) and the loader's estimated ones (oriented that way) describe alike.
+Normals are used as given: flipping them to point away from the centroid (as the loader orients
+estimated ones) cost 3.5 mIoU and 8 mAP50 at K=8 on the dev split (seed 0: 50.0/23.6 against
+53.5/32.0), the scans' own normals carry which side of a surface was seen.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,7 +57,8 @@ def moments(scan: Scan, sp: Superpoints) -> Moments:
     local = xyz - mu[labels]
     cov = mean(np.einsum("ni,nj->nij", local, local).reshape(-1, 9)).reshape(s, 3, 3)
     normal = scan.normal.astype(np.float64)
-    normal = normal * np.where(np.einsum("ni,ni->n", normal, centred) < 0, -1.0, 1.0)[:, None]
+    if os.environ.get("H3_FLIP"):
+        normal = normal * np.where(np.einsum("ni,ni->n", normal, centred) < 0, -1.0, 1.0)[:, None]
     e = sp.edges.astype(np.int64)
     adj = sparse.coo_matrix((np.r_[cnt[e[:, 1]], cnt[e[:, 0]]], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(s, s)).tocsr()
     return Moments(cnt, mu, cov, mean(normal), _hull_points(xyz), adj, scan.n)

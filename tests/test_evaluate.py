@@ -146,3 +146,60 @@ def test_real_shapes_voting_beats_naive_with_the_simulated_detector(tmp_path):
     )
     assert voting.to_json()["overall"]["miou"] > naive.to_json()["overall"]["miou"] + 8
     assert voting.to_json()["overall"]["map50"] > naive.to_json()["overall"]["map50"]
+
+
+def test_protocol_rows_per_k_average_seeds_and_like_for_like(tmp_path):
+    from pipeline.protocol import draw, format_grid, pools, run_protocol
+
+    train_dir = write_scans(tmp_path / "a", {"Chair": 3, "Kettle": 1})
+    test_dir = write_scans(tmp_path / "b", {"Chair": 1, "Kettle": 1})
+    train, test = pools(train_dir, test_dir)
+    assert {c: len(p) for c, p in train.items()} == {"Chair": 3, "Kettle": 1}
+    detector = OracleDetector()
+    grid = run_protocol(train, test, detector, shots=[1, 2], seeds=[0, 1], angles=ANGLES, size=120, progress=lambda _: None)
+    assert detector.tuned == [1, 1, 1, 1, 2, 2]  # K=1: Chair and Kettle per seed; K=2: Chair only
+    out = grid.to_json()
+    assert out["seeds"] == [0, 1] and set(out["shots"]) == {"1", "2"}
+    one = out["shots"]["1"]
+    assert {"overall", "categories", "seconds_per_shape"} <= set(one)  # today's schema per K
+    assert set(one["categories"]) == {"Chair", "Kettle"} and set(out["shots"]["2"]["categories"]) == {"Chair"}
+    assert out["skipped"]["2"] == {"Kettle": "1 training shape(s), fewer than 2"}
+    assert out["like_for_like"]["categories"] == ["Chair"]
+    chair = [grid.reports[(1, s)].summaries()["Chair"]["miou"] for s in (0, 1)]
+    assert one["categories"]["Chair"]["miou"] == pytest.approx(np.mean(chair))
+    assert out["like_for_like"]["shots"]["1"]["miou"] == pytest.approx(one["categories"]["Chair"]["miou"])
+    assert "like-for-like over 1 categories: Chair" in format_grid(grid)
+    # draws are seeded per category and differ between seeds
+    assert draw(train["Chair"], 2, 0, "Chair") == draw(train["Chair"], 2, 0, "Chair")
+    assert any(draw(train["Chair"], 1, s, "Chair") != draw(train["Chair"], 1, 0, "Chair") for s in range(1, 6))
+
+
+def test_dev_split_is_disjoint_and_names_real_shapes():
+    from pipeline.protocol import MAX_TRAIN, load_dev_split
+
+    split = load_dev_split()
+    for cat, ids in split.items():
+        assert ids["train"] and ids["test"] and set(ids["train"]).isdisjoint(ids["test"]), cat
+        assert len(ids["train"]) <= MAX_TRAIN and all(i.startswith(cat + "_") for i in ids["train"] + ids["test"])
+    if (SHARED_DATA / "fused").is_dir():
+        stems = {p.stem for p in (SHARED_DATA / "fused").glob("*.npz")}
+        assert {i for v in split.values() for i in v["train"] + v["test"]} <= stems
+
+
+def test_cli_protocol_takes_several_shots_and_seeds(tmp_path, monkeypatch):
+    from app.commands import eval as eval_command
+
+    train_dir = write_scans(tmp_path / "a", {"Chair": 2})
+    test_dir = write_scans(tmp_path / "b", {"Chair": 1})
+    from pipeline import protocol
+
+    monkeypatch.setattr(pipeline.detectors, "load_detector", lambda spec: OracleDetector())
+    monkeypatch.setattr(protocol, "run_protocol", functools.partial(protocol.run_protocol, angles=ANGLES, size=120))
+    parser = argparse.ArgumentParser()
+    eval_command.add_arguments(parser)
+    out = tmp_path / "grid.json"
+    args = parser.parse_args(["--train", str(train_dir), "--data", str(test_dir), "--detector", "oracle", "--shots", "1", "2", "--seeds", "0", "1", "--json", str(out)])
+    assert eval_command.run(args) == 0
+    assert set(json.loads(out.read_text())["shots"]) == {"1", "2"}
+    with pytest.raises(ScanError, match="--train DIR"):
+        eval_command.run(parser.parse_args(["--data", str(test_dir), "--detector", "oracle", "--shots", "1", "2"]))

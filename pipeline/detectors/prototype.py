@@ -108,6 +108,7 @@ def shape_samples(shape: Scan, sp: Superpoints, parts: Sequence[str]) -> tuple[n
     )
 
 
+EDGE_ROWS = 4000  # edge rows the instance classifier is fitted on (a seeded sample; tuning stays fast)
 UNCONFIRMED = 0.3  # weight of a superpoint whose part the user left as proposed, against a confirmed one
 
 
@@ -155,6 +156,7 @@ def _forward(tensors: dict[str, np.ndarray], x: np.ndarray) -> np.ndarray:
 
 ORIENT_COLUMNS = np.r_[0:3, 6, 8, 15:24, 25:31]  # the descriptors that change with the scan's rotation (and size)
 ORIENT_ROWS = 1200  # training superpoints kept in the prompt to score candidate rotations
+ORIENT_SHAPES = 2  # stored shapes whose principal axes give candidates (each adds 24; propose stays under 0.3 s)
 ORIENT_MARGIN = 0.85  # another rotation must look at least this much closer to the stored shapes than the scan as it lies
 
 
@@ -180,14 +182,14 @@ def orient(tensors: dict[str, np.ndarray], m: Moments) -> tuple[np.ndarray, floa
     mean distance to the nearest stored superpoint): only the right frame puts lids on top and
     handles on fronts like the stored shapes. The scan keeps its own frame unless another
     rotation scores clearly better (ORIENT_MARGIN)."""
-    if "orient_x" not in tensors:
+    if "orient_x" not in tensors or os.environ.get("H3_NO_ORIENT"):
         return np.eye(3), 0.0
     from pipeline.canonical import CUBE
 
     ref = tensors["orient_x"].astype(np.float64)
     mu, sd = tensors["mean"][ORIENT_COLUMNS], tensors["std"][ORIENT_COLUMNS]
     own = scan_axes(m)
-    cands = [np.eye(3)[None], CUBE] + [np.einsum("ji,cjk,kl->cil", axes, CUBE, own) for axes in tensors["axes"]]
+    cands = [np.eye(3)[None], CUBE] + [np.einsum("ji,cjk,kl->cil", axes, CUBE, own) for axes in tensors["axes"][:ORIENT_SHAPES]]
     cands = np.concatenate(cands)
     weight = np.sqrt(m.count)
     weight = weight / weight.sum()
@@ -201,6 +203,19 @@ def orient(tensors: dict[str, np.ndarray], m: Moments) -> tuple[np.ndarray, floa
     if scores[best] >= ORIENT_MARGIN * scores[0]:
         return np.eye(3), float(scores[0])
     return cands[best], float(scores[best])
+
+
+SMOOTH = float(os.environ.get("H3_SMOOTH", "0"))
+
+
+def smooth(probs: np.ndarray, m: Moments, beta: float) -> np.ndarray:
+    """Class probabilities averaged with the superpoint's neighbours' (size-weighted), weight beta."""
+    if beta <= 0:
+        return probs
+    adj = m.adjacency
+    wsum = np.asarray(adj.sum(axis=1)).ravel()
+    around = np.where(wsum[:, None] > 0, adj @ probs / np.maximum(wsum, 1e-12)[:, None], probs)
+    return (probs + beta * around) / (1 + beta)
 
 
 def classify(prompt: Prompt, scan: Scan, sp: Superpoints, parts: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
@@ -220,7 +235,7 @@ def predict(prompt: Prompt, scan: Scan, sp: Superpoints, parts: Sequence[str]) -
     m = moments(scan, sp)
     rot, _ = orient(prompt.tensors, m)
     x = features(m, rot)
-    probs = _forward(prompt.tensors, x)
+    probs = smooth(_forward(prompt.tensors, x), m, SMOOTH)
     cols = [known.index(p) + 1 if p in known else -1 for p in parts]
     asked = np.stack([probs[:, c] if c >= 0 else np.zeros(sp.count) for c in cols], axis=1)
     full = np.hstack([1.0 - asked.sum(axis=1, keepdims=True), asked])
@@ -231,7 +246,7 @@ def split_instances(prompt: Prompt, sp: Superpoints, pred: np.ndarray, x: np.nda
     """(S,) instance ids: same-part superpoints grouped by the prompt's edge classifier (when it
     learned one: the stored shapes had adjacent instances of one part), else connected."""
     t = prompt.tensors
-    if "edge_w0" not in t or not sp.edges.size:
+    if "edge_w0" not in t or not sp.edges.size or os.environ.get("H3_NO_EDGES"):
         return group(sp, pred)
     known = list(prompt.meta.get("parts", []))
     lookup = np.array([known.index(p) if p in known else len(known) for p in parts] + [len(known)])
@@ -267,6 +282,8 @@ class PrototypeDetector:
         with _one_blas_thread():
             tensors, losses = self._fit(x, y, w, len(parts) + 1, progress)
         ex, ey = (np.concatenate(a) for a in list(zip(*samples))[4:6])
+        keep = np.random.default_rng(self.seed).permutation(len(ey))[:EDGE_ROWS]
+        ex, ey = ex[keep], ey[keep]
         if ey.size and 0 < ey.sum() < ey.size:  # adjacent instances of one part exist to learn from
             with _one_blas_thread():
                 edge, _ = replace(self, hidden=32, epochs=200)._fit(ex, ey, np.ones(len(ey), np.float32), 2)
