@@ -14,7 +14,6 @@ estimated ones) cost 3.5 mIoU and 8 mAP50 at K=8 on the dev split (seed 0: 50.0/
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,13 +51,10 @@ def moments(scan: Scan, sp: Superpoints) -> Moments:
     def mean(a: np.ndarray) -> np.ndarray:
         return np.stack([np.bincount(labels, weights=a[:, i], minlength=s) for i in range(a.shape[1])], axis=1) / cnt[:, None]
 
-    centred = xyz - xyz.mean(axis=0)
     mu = mean(xyz)
     local = xyz - mu[labels]
     cov = mean(np.einsum("ni,nj->nij", local, local).reshape(-1, 9)).reshape(s, 3, 3)
     normal = scan.normal.astype(np.float64)
-    if os.environ.get("H3_FLIP"):
-        normal = normal * np.where(np.einsum("ni,ni->n", normal, centred) < 0, -1.0, 1.0)[:, None]
     e = sp.edges.astype(np.int64)
     adj = sparse.coo_matrix((np.r_[cnt[e[:, 1]], cnt[e[:, 0]]], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(s, s)).tocsr()
     return Moments(cnt, mu, cov, mean(normal), _hull_points(xyz), adj, scan.n)

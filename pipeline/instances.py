@@ -19,6 +19,7 @@ from pipeline.superpoints import Superpoints, majority
 
 POS, SIZE, NORMAL = slice(0, 3), 8, slice(21, 24)  # columns of pipeline.features.features
 SAME = 0.5  # average-linkage threshold on P(same instance)
+LEAST = 0.5  # a group under this share of its part's smallest stored instance is a fragment
 
 
 def edge_features(x: np.ndarray, edges: np.ndarray, part: np.ndarray, parts: int) -> np.ndarray:
@@ -50,9 +51,24 @@ def edge_samples(x: np.ndarray, sp: Superpoints, part: np.ndarray, key: np.ndarr
     return edge_features(x, e, part, parts), (key[e[:, 0]] == key[e[:, 1]]).astype(np.int64)
 
 
-def group(sp: Superpoints, pred: np.ndarray, same: np.ndarray | None = None) -> np.ndarray:
+def typical_sizes(sem: np.ndarray, ins: np.ndarray, parts: int) -> list[list[float]]:
+    """Per part, the fractions of the shape's points in each of its instances (for `group`)."""
+    out: list[list[float]] = [[] for _ in range(parts)]
+    for j in range(parts):
+        mine = sem == j
+        if mine.any():
+            out[j] += list(np.unique(ins[mine], return_counts=True)[1] / len(sem))
+    return out
+
+
+def group(
+    sp: Superpoints, pred: np.ndarray, same: np.ndarray | None = None, size: np.ndarray | None = None, least: np.ndarray | None = None
+) -> np.ndarray:
     """(S,) instance id per superpoint, -1 for other. `same` is P(same instance) per edge of
-    sp.edges (None: every same-part edge joins, i.e. connected components)."""
+    sp.edges (None: every same-part edge joins, i.e. connected components). With `size` (points
+    per superpoint, as a fraction of the scan) and `least` (per part, the smallest plausible
+    instance), a group below its part's least size joins the neighbour it is most linked to:
+    the edge classifier alone cut doors into fragments (2 doors became up to 12)."""
     e = sp.edges.astype(np.int64)
     ok = (pred[e[:, 0]] >= 0) & (pred[e[:, 0]] == pred[e[:, 1]]) if e.size else np.zeros(0, bool)
     p = np.ones(len(e)) if same is None else np.asarray(same, np.float64)
@@ -79,6 +95,28 @@ def group(sp: Superpoints, pred: np.ndarray, same: np.ndarray | None = None) -> 
             merged[1] += count_k
         root[members[b]] = a
         members[a] += members.pop(b)
+    if size is not None and least is not None and p.size:
+        root = _absorb_small(root, e, p, pred, size, least)
     ids, inverse = np.unique(np.where(pred >= 0, root, -1), return_inverse=True)
     out = inverse.ravel() - (1 if ids.size and ids[0] == -1 else 0)
     return np.where(pred >= 0, out, -1)
+
+
+def _absorb_small(root: np.ndarray, e: np.ndarray, p: np.ndarray, pred: np.ndarray, size: np.ndarray, least: np.ndarray) -> np.ndarray:
+    """Merge groups smaller than their part's least instance size into their most-linked
+    neighbour (summed P(same)), the smallest first."""
+    root = root.copy()
+    part = np.full(len(root), -1)
+    part[root] = pred  # every member of a group has the group's part
+    while True:
+        mass = np.bincount(root, weights=size, minlength=len(root))
+        a, b = root[e[:, 0]], root[e[:, 1]]
+        cross = a != b
+        small = (part >= 0) & (mass > 0) & (mass < least[np.maximum(part, 0)])
+        touching = np.unique(np.r_[a[cross & small[a]], b[cross & small[b]]])
+        if touching.size == 0:
+            return root
+        g = touching[np.argmin(mass[touching])]
+        out, back = cross & (a == g), cross & (b == g)
+        uniq, inv = np.unique(np.r_[b[out], a[back]], return_inverse=True)
+        root[root == g] = uniq[np.argmax(np.bincount(inv, weights=np.r_[p[out], p[back]]))]

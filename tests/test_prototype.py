@@ -174,7 +174,7 @@ def test_two_touching_boxes_of_one_part_give_two_instances():
     from pipeline.scene import Scene
 
     train = [two_doors(s) for s in (0, 1, 2)]
-    detector = PrototypeDetector(epochs=200)
+    detector = PrototypeDetector(epochs=200, edges=1)
     prompt = detector.tune(train, ["door"])
     assert "edge_w0" in prompt.tensors  # the shapes had adjacent same-part instances to learn from
     test = two_doors(9)

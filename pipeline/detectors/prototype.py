@@ -33,7 +33,7 @@ from pipeline.detections import Detections
 from pipeline.detectors.base import Progress, Prompt
 from pipeline.errors import DetectorError
 from pipeline.features import Moments, features, moments
-from pipeline.instances import edge_features, edge_samples, group, instance_targets
+from pipeline.instances import LEAST, edge_features, edge_samples, group, instance_targets, typical_sizes
 from pipeline.segmentation import Segmentation
 from pipeline.superpoints import Superpoints, compute_superpoints, majority
 
@@ -182,7 +182,7 @@ def orient(tensors: dict[str, np.ndarray], m: Moments) -> tuple[np.ndarray, floa
     mean distance to the nearest stored superpoint): only the right frame puts lids on top and
     handles on fronts like the stored shapes. The scan keeps its own frame unless another
     rotation scores clearly better (ORIENT_MARGIN)."""
-    if "orient_x" not in tensors or os.environ.get("H3_NO_ORIENT"):
+    if "orient_x" not in tensors:
         return np.eye(3), 0.0
     from pipeline.canonical import CUBE
 
@@ -246,7 +246,7 @@ def split_instances(prompt: Prompt, sp: Superpoints, pred: np.ndarray, x: np.nda
     """(S,) instance ids: same-part superpoints grouped by the prompt's edge classifier (when it
     learned one: the stored shapes had adjacent instances of one part), else connected."""
     t = prompt.tensors
-    if "edge_w0" not in t or not sp.edges.size or os.environ.get("H3_NO_EDGES"):
+    if "edge_w0" not in t or not sp.edges.size:
         return group(sp, pred)
     known = list(prompt.meta.get("parts", []))
     lookup = np.array([known.index(p) if p in known else len(known) for p in parts] + [len(known)])
@@ -254,7 +254,9 @@ def split_instances(prompt: Prompt, sp: Superpoints, pred: np.ndarray, x: np.nda
     part = np.where(pred >= 0, part, -1)
     edge = {k[5:]: v for k, v in t.items() if k.startswith("edge_")}
     same = _forward(edge, edge_features(x, sp.edges.astype(np.int64), part, len(known)))[:, 1]
-    return group(sp, pred, same)
+    least = np.r_[t["least"], 0.0][np.where(lookup[:-1] < len(known), lookup[:-1], len(known))] if "least" in t else None
+    size = np.bincount(sp.labels, minlength=sp.count) / max(sp.labels.size, 1)
+    return group(sp, pred, same, size, least)
 
 
 @dataclass(frozen=True)
@@ -263,6 +265,11 @@ class PrototypeDetector:
     hidden: int = 64
     epochs: int = 300
     seed: int = 0
+    # 1: split same-part superpoints into instances by the edge classifier of pipeline.instances.
+    # Off by default: on the dev split at K=8 (seed 0) it gave 18.3 mAP50 on StorageFurniture and
+    # 12.4 on Table against 20.1 and 14.2 for connected components (39.3 vs 39.8 even with the
+    # true parts): the edges between two doors look like the edges within one.
+    edges: int = 0
 
     def tune(self, shapes: Sequence[Scan], parts: Sequence[str], progress: Progress | None = None) -> Prompt:
         """Fit the superpoint classifier on labeled shapes (class 0 = other, class j + 1 = parts[j])."""
@@ -284,10 +291,12 @@ class PrototypeDetector:
         ex, ey = (np.concatenate(a) for a in list(zip(*samples))[4:6])
         keep = np.random.default_rng(self.seed).permutation(len(ey))[:EDGE_ROWS]
         ex, ey = ex[keep], ey[keep]
-        if ey.size and 0 < ey.sum() < ey.size:  # adjacent instances of one part exist to learn from
+        if self.edges and ey.size and 0 < ey.sum() < ey.size:  # adjacent instances of one part exist to learn from
             with _one_blas_thread():
                 edge, _ = replace(self, hidden=32, epochs=200)._fit(ex, ey, np.ones(len(ey), np.float32), 2)
             tensors.update({f"edge_{k}": v for k, v in edge.items()})
+            sizes = [typical_sizes(_remap(sh, parts), np.asarray(sh.ins), len(parts)) for sh in labeled]
+            tensors["least"] = np.array([LEAST * min((f for s in sizes for f in s[j]), default=0.0) for j in range(len(parts))], np.float32)
         rows = np.random.default_rng(self.seed).permutation(len(x))[:ORIENT_ROWS]
         tensors["orient_x"] = ((x[rows][:, ORIENT_COLUMNS] - tensors["mean"][ORIENT_COLUMNS]) / tensors["std"][ORIENT_COLUMNS]).astype(np.float32)
         tensors["axes"] = np.stack([a[3] for a in samples[:4]]).astype(np.float32)
@@ -448,11 +457,11 @@ def instance_detections(
 
 
 def from_spec(argument: str, allow_download: bool) -> PrototypeDetector:
-    """`prototype` or `prototype:hidden=64,epochs=300,seed=0`; nothing is ever downloaded."""
+    """`prototype` or `prototype:hidden=64,epochs=300,seed=0,edges=1`; nothing is ever downloaded."""
     options: dict[str, int] = {}
     for item in filter(None, (a.strip() for a in argument.split(","))):
         key, _, value = item.partition("=")
-        if key not in ("hidden", "epochs", "seed") or not value.isdigit():
-            raise DetectorError(f"prototype:{argument}: unknown option {item!r}; use hidden=N, epochs=N or seed=N")
+        if key not in ("hidden", "epochs", "seed", "edges") or not value.isdigit():
+            raise DetectorError(f"prototype:{argument}: unknown option {item!r}; use hidden=N, epochs=N, seed=N or edges=0|1")
         options[key] = int(value)
     return PrototypeDetector(**options)
