@@ -205,7 +205,10 @@ def orient(tensors: dict[str, np.ndarray], m: Moments) -> tuple[np.ndarray, floa
     return cands[best], float(scores[best])
 
 
-SMOOTH = float(os.environ.get("H3_SMOOTH", "0"))
+# Each superpoint's class probabilities averaged with its neighbours' (weight 1): stray
+# one-superpoint parts vanish. Measured on the dev split, K=8 seed 0: mAP50 32.0 -> 48.5
+# (Bottle 60 -> 100, StorageFurniture 21 -> 29, Table 15 -> 17), mIoU 51.7 -> 51.9.
+SMOOTH = 1.0
 
 
 def smooth(probs: np.ndarray, m: Moments, beta: float) -> np.ndarray:
