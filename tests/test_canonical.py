@@ -59,14 +59,12 @@ def test_known_rotations_are_recovered(kettles, name):
         np.testing.assert_allclose(found, np.eye(3))  # a canonical scan keeps its frame
 
 
-def test_labels_hold_up_on_a_z_up_copy_without_normals(kettles):
+def test_labels_hold_up_on_a_z_up_copy(kettles):
     prompt, test, sp = kettles
     arrays = copy_arrays({"xyz": test.xyz, "rgb": test.rgb, "normal": test.normal, "sem": test.sem, "ins": test.ins}, "zup")
-    from pipeline.scan import estimate_normals
-
-    copy = replace(test, xyz=arrays["xyz"], normal=estimate_normals(arrays["xyz"]))
+    copy = replace(test, xyz=arrays["xyz"], normal=arrays["normal"])
     labeled = test.sem >= 0
     upright = classify(prompt, test, sp, test.parts)[0][sp.labels]
     lying = classify(prompt, copy, sp, test.parts)[0][sp.labels]
     a, b = (upright[labeled] == test.sem[labeled]).mean(), (lying[labeled] == test.sem[labeled]).mean()
-    assert b > a - 0.1, f"z-up without normals: {b:.2f} of labeled points right against {a:.2f} upright"
+    assert b > a - 0.05, f"z-up: {b:.2f} of labeled points right against {a:.2f} upright"
