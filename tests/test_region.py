@@ -1,0 +1,129 @@
+"""Region clicks on hand-made scenes: two boxes touching along a crease, hand-made superpoints."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline import region as rg
+from pipeline.scan import make_scan
+from pipeline.superpoints import Superpoints, adjacency, knn_edges
+
+H = 0.05  # grid spacing of the sampled faces
+
+
+def _face(origin, u, v, nu: int, nv: int, normal) -> tuple[np.ndarray, np.ndarray]:
+    i, j = np.meshgrid(np.arange(nu) + 0.5, np.arange(nv) + 0.5, indexing="ij")
+    pts = np.asarray(origin) + H * (i.reshape(-1, 1) * np.asarray(u) + j.reshape(-1, 1) * np.asarray(v))
+    return pts, np.tile(np.asarray(normal, float), (len(pts), 1))
+
+
+def _box(lo, hi, skip_top=None, skip_bottom=False):
+    """Surface samples of an axis box with outward normals, a patch id per point (face*4 + quadrant)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    n = np.round((hi - lo) / H).astype(int)
+    ex, ey, ez = np.eye(3)
+    faces = [
+        (lo, ex, ez, n[0], n[2], -ey), (lo + [0, n[1] * H, 0], ex, ez, n[0], n[2], ey),  # bottom, top
+        (lo, ey, ez, n[1], n[2], -ex), (lo + [n[0] * H, 0, 0], ey, ez, n[1], n[2], ex),  # left, right
+        (lo, ex, ey, n[0], n[1], -ez), (lo + [0, 0, n[2] * H], ex, ey, n[0], n[1], ez),  # back, front
+    ]
+    pts, nrm, patch = [], [], []
+    for f, (o, u, v, nu, nv, normal) in enumerate(faces):
+        p, q = _face(o, u, v, nu, nv, normal)
+        keep = np.ones(len(p), bool)
+        if f == 0 and skip_bottom:
+            keep[:] = False
+        if f == 1 and skip_top is not None:  # the part of the top another box covers
+            x0, x1, z0, z1 = skip_top
+            keep = ~((p[:, 0] > x0) & (p[:, 0] < x1) & (p[:, 2] > z0) & (p[:, 2] < z1))
+        centre = p.mean(axis=0)
+        quadrant = (p @ u > centre @ u).astype(int) * 2 + (p @ v > centre @ v).astype(int)
+        pts.append(p[keep])
+        nrm.append(q[keep])
+        patch.append((f * 4 + quadrant)[keep])
+    return np.concatenate(pts), np.concatenate(nrm), np.concatenate(patch)
+
+
+def two_boxes():
+    """A wide low box A with a narrower box B standing on it: B's walls meet A's top in a concave crease."""
+    pa, na, qa = _box([0, 0, 0], [2.0, 0.5, 1.5], skip_top=(0.5, 1.5, 0.25, 1.25))
+    pb, nb, qb = _box([0.5, 0.5, 0.25], [1.5, 1.5, 1.25], skip_bottom=True)
+    xyz = np.concatenate([pa, pb])
+    box = np.r_[np.zeros(len(pa), int), np.ones(len(pb), int)]
+    patch = np.r_[qa, 100 + qb]
+    scan = make_scan(xyz, np.full((len(xyz), 3), 128, np.uint8), normal=np.concatenate([na, nb]))
+    return scan, box, patch
+
+
+def superpoints_of(scan, patch) -> Superpoints:
+    _, labels = np.unique(patch, return_inverse=True)
+    labels = labels.ravel().astype(np.int32)
+    return Superpoints(labels, adjacency(labels, knn_edges(scan.xyz, 10)))
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+def seed_of(scan, mask: np.ndarray) -> np.ndarray:
+    """The point of `mask` nearest its centroid (a click in the middle of the part)."""
+    idx = np.flatnonzero(mask)
+    c = scan.xyz[idx].mean(axis=0)
+    return idx[[np.argmin(np.linalg.norm(scan.xyz[idx] - c, axis=1))]]
+
+
+@pytest.fixture(scope="module")
+def scene():
+    scan, box, patch = two_boxes()
+    graph = rg.point_graph(scan)
+    return scan, box, patch, graph
+
+
+@pytest.mark.parametrize("method", ["cut", "walk"])
+def test_one_click_selects_one_box(scene, method):
+    scan, box, patch, graph = scene
+    levels = [rg.level(graph, superpoints_of(scan, patch))]
+    for b in (0, 1):
+        seed = seed_of(scan, (box == b) & (patch % 100 // 4 == 5))  # the front face's middle
+        got = rg.region(graph, levels, seed, method=method)
+        assert iou(got, box == b) > 0.97, (b, iou(got, box == b))
+
+
+def test_negative_click_removes_a_wrongly_included_piece(scene):
+    scan, box, patch, graph = scene
+    levels = [rg.level(graph, superpoints_of(scan, patch))]
+    seed = seed_of(scan, (box == 0) & (patch // 4 == 5))
+    base = np.ones(scan.n, bool)  # a proposal that merged both boxes into one instance
+    first = rg.region(graph, levels, seed, base=base)
+    assert (first & (box == 1)).mean() / (box == 1).mean() > 0.9  # the proposal's wrong box is kept
+    neg = seed_of(scan, (box == 1) & (patch % 100 // 4 == 5))
+    second = rg.region(graph, levels, seed, neg, base=base)
+    assert iou(second, box == 0) > 0.97, iou(second, box == 0)
+
+
+def test_a_superpoint_the_cut_runs_through_is_split_at_point_level(scene):
+    scan, box, patch, graph = scene
+    # one hand-made superpoint straddles the crease: B's lowest wall strip and A's top strip next to it
+    straddle = (np.abs(scan.xyz[:, 0] - scan.xyz[box == 1, 0].min()) < 0.12) & (scan.xyz[:, 1] < scan.xyz[box == 1, 1].min() + 0.1)
+    straddle &= scan.xyz[:, 1] > scan.xyz[box == 0, 1].max() - 0.1
+    assert (straddle & (box == 0)).sum() > 10 and (straddle & (box == 1)).sum() > 10
+    patch = np.where(straddle, 999, patch)
+    levels = [rg.level(graph, superpoints_of(scan, patch))]
+    seed = seed_of(scan, (box == 1) & (patch % 100 // 4 == 5))
+    got = rg.region(graph, levels, seed)
+    assert iou(got, box == 1) > 0.99
+    assert got[straddle & (box == 1)].all() and not got[straddle & (box == 0)].any()
+
+
+def test_the_coarsest_level_that_separates_the_seeds_is_used(scene):
+    scan, box, patch, graph = scene
+    one = Superpoints(np.zeros(scan.n, np.int32), np.zeros((0, 2), np.int32))  # everything one superpoint
+    levels = [rg.level(graph, one), rg.level(graph, superpoints_of(scan, patch))]
+    front = (box == 0) & (patch // 4 == 5)  # A's front face: one flat piece even after the crease split
+    left, right = front & (scan.xyz[:, 0] < np.median(scan.xyz[front, 0])), front & (scan.xyz[:, 0] > np.median(scan.xyz[front, 0]))
+    pos, neg = seed_of(scan, left), seed_of(scan, right)
+    assert levels[0].labels[pos] == levels[0].labels[neg]
+    got = rg.region(graph, levels, pos, neg)
+    assert got[pos].all() and not got[neg].any()
+    assert iou(rg.region(graph, levels[:1], pos), box == 0) > 0.97  # alone, the coarse level finds box A
