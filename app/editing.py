@@ -9,8 +9,7 @@ from __future__ import annotations
 
 import json
 import threading
-import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -18,10 +17,12 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from pipeline.atomic import atomic_save_npz
+from app.autosave import Autosaver
 from pipeline.errors import ScanError
 from pipeline.scan import Scan
 from pipeline.segmentation import Segmentation
+from pipeline.region import RegionCache, negative_region, part_logodds
+from pipeline.region import region as region_of
 from pipeline.superpoints import Superpoints
 
 Recut = Callable[[Scan, float], Superpoints]  # (scan, reg) -> superpoints
@@ -42,6 +43,20 @@ class Change:
     parts: tuple[tuple[str, ...], tuple[str, ...]] | None = None  # before, after
     superpoints: tuple[Superpoints, Superpoints] | None = None
     reg: tuple[float, float] | None = None
+    confirmed: tuple[np.ndarray, np.ndarray] | None = None  # confirmed at idx, before and after
+    seeds: tuple[dict, dict] | None = None  # every instance's region-click seeds, before and after
+
+
+@dataclass(frozen=True)
+class Seeds:
+    """One instance's region clicks: positive and negative point indices, and the points it held
+    before its first region click (a proposal), which the re-solve keeps unless told otherwise."""
+
+    positive: tuple[int, ...] = ()
+    negative: tuple[int, ...] = ()
+    base: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    price: float | None = None  # the size price the first click chose (pipeline.region)
+    removed: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # negative clicks' regions
 
 
 def default_recut(scan: Scan, reg: float) -> Superpoints:
@@ -74,6 +89,11 @@ class EditSession:
         self.parts: tuple[str, ...] = tuple(parts) or scan.parts
         self.sem = np.full(scan.n, -1, np.int32)
         self.ins = np.full(scan.n, -1, np.int32)
+        self.confirmed = np.zeros(scan.n, bool)  # labels the user set or confirmed by an edit
+        self.seeds: dict[int, Seeds] = {}  # region-click seeds per instance
+        self.levels: list[Superpoints] = []  # superpoint levels for region clicks, coarse to fine
+        self.probabilities: np.ndarray | None = None  # (N, parts) detector part probabilities
+        self._regions = RegionCache()
         if labels is not None and labels[0] is not None:
             self.sem, self.ins = global_instances(labels[0], labels[1])
         self.version = 0  # bumps on every change, so views know when to recolor
@@ -81,7 +101,7 @@ class EditSession:
         self._undo: list[Change] = []
         self._redo: list[Change] = []
         self._listeners: list[Callable[[EditSession], None]] = []
-        self._autosave = _Autosaver(Path(autosave_path)) if autosave_path else None
+        self._autosave = Autosaver(Path(autosave_path)) if autosave_path else None
         self._sp_index = _members(superpoints.labels)
         if self._autosave is not None and self._autosave.path.exists():
             self._restore(self._autosave.path)
@@ -104,6 +124,19 @@ class EditSession:
 
     def instance_at(self, point: int) -> int:
         return int(self.ins[point])
+
+    def next_instance(self, active: int | None = None) -> int:
+        """The instance the next click adds to: `active` while it has points, else the id a new
+        instance gets (so "next click: instance N" stays true after an undo)."""
+        with self.lock:
+            if active is not None and active >= 0 and (self.ins == active).any():
+                return int(active)
+            return self._new_instance()
+
+    def confirmed_mask(self) -> np.ndarray:
+        """(N,) bool: labels the user set or confirmed by an edit, not left as proposed."""
+        with self.lock:
+            return self.confirmed.copy()
 
     def instances(self) -> dict[int, int]:
         """instance id -> part index, for every instance with points."""
@@ -151,10 +184,47 @@ class EditSession:
         self._check_part(part)
         with self.lock:
             idx = self.points_of(superpoint_ids)
-            owner = self.sem[self.ins == instance] if instance is not None and instance >= 0 else np.zeros(0)
-            if instance is None or instance < 0 or (len(owner) and owner[0] != part):
-                instance = self._new_instance()  # none asked, or it now belongs to another part
+            instance = self.next_instance(instance)
+            owner = self.sem[self.ins == instance]
+            if len(owner) and owner[0] != part:
+                instance = self._new_instance()  # it belongs to another part
             self._apply("assign", idx, np.full(len(idx), part, np.int32), np.full(len(idx), instance, np.int32))
+            return int(instance)
+
+    def region_click(self, point: int, part: int, instance: int | None = None, negative: bool = False) -> int:
+        """Select the whole region of a part instance around a click (one undo step).
+
+        A click adds a positive seed to `instance` (a new instance of `part` when None or gone), a
+        Ctrl-click (`negative`) a negative one; the instance alone is re-solved from all its
+        seeds (pipeline.region). Returns the instance id, -1 when a negative click had none."""
+        self._check_part(part)
+        with self.lock:
+            instance = self.next_instance(instance)
+            held = self.ins == instance
+            if held.any() and self.sem[held][0] != part:
+                instance, held = self._new_instance(), np.zeros(self.scan.n, bool)
+            if negative and not held.any():
+                return -1
+            old = self.seeds.get(instance) or Seeds(base=np.flatnonzero(held))
+            pos = old.positive + (() if negative else (int(point),))
+            neg = old.negative + ((int(point),) if negative else ())
+            base = np.zeros(self.scan.n, bool)
+            base[old.base] = True
+            other = (self.ins >= 0) & ~held
+            logodds = None if self.probabilities is None else part_logodds(self.probabilities, part)
+            graph, levels = self._regions.get(self.scan, self.levels or [self.superpoints])
+            removed = np.zeros(self.scan.n, bool)
+            removed[old.removed] = True
+            if negative:
+                removed |= negative_region(graph, levels, np.array([point]), np.array(pos, np.int64))
+            args = (np.array(pos, np.int64), np.array(neg, np.int64), base, other, logodds, old.price, removed, not negative)
+            mask, price = region_of(graph, levels, *args)
+            idx = np.flatnonzero(mask | held)
+            sem_new = np.where(mask[idx], part, -1).astype(np.int32)
+            ins_new = np.where(mask[idx], instance, -1).astype(np.int32)
+            seeds = dict(self.seeds)
+            seeds[instance] = Seeds(pos, neg, old.base, price, np.flatnonzero(removed))
+            self._apply("region", idx, sem_new, ins_new, seeds=seeds)
             return int(instance)
 
     def erase(self, superpoint_ids: Sequence[int] | np.ndarray) -> None:
@@ -216,19 +286,29 @@ class EditSession:
             self._apply(name, idx, seg.sem.astype(np.int32), seg.ins.astype(np.int32), parts=parts)
 
     def set_granularity(self, reg: float) -> None:
-        """Re-cut the superpoints with another regularization; each new superpoint takes the
-        majority label of its points, so boundaries snap to the new pieces."""
+        """Re-cut the superpoints with another regularization. Labels are per point: this only
+        regroups what one plain click selects and never changes a label (a small part that a
+        coarse cut would swallow keeps its points)."""
         with self.lock:
             if abs(reg - self.reg) < 1e-12:
                 return
             new = self.recut(self.scan, float(reg))
             if new.labels.shape != (self.scan.n,):
                 raise ScanError(f"{self.scan.source}: re-cut gave {new.labels.shape[0]} labels for {self.scan.n} points")
-            sem_new, ins_new = majority_labels(new.labels, self.sem, self.ins)
-            idx = np.arange(self.scan.n)
-            self._apply(
-                "granularity", idx, sem_new, ins_new, superpoints=(self.superpoints, new), reg=(self.reg, float(reg))
-            )
+            empty = np.zeros(0, np.int32)
+            self._apply("granularity", empty, empty, empty, superpoints=(self.superpoints, new), reg=(self.reg, float(reg)))
+
+    def set_levels(self, levels: Sequence[Superpoints]) -> None:
+        """Superpoints at a few granularities, coarse to fine, for region clicks (computed once
+        per scan in the background; until then region clicks use the current superpoints)."""
+        with self.lock:
+            self.levels = [lv for lv in levels if lv.labels.shape == (self.scan.n,)]
+
+    def set_probabilities(self, probabilities: np.ndarray | None) -> None:
+        """(N, parts) per-point part probabilities of the detector (None: geometry only)."""
+        with self.lock:
+            ok = probabilities is not None and probabilities.shape == (self.scan.n, len(self.parts))
+            self.probabilities = np.asarray(probabilities, np.float32) if ok else None
 
     def undo(self) -> bool:
         with self.lock:
@@ -263,14 +343,27 @@ class EditSession:
     def _new_instance(self) -> int:
         return int(self.ins.max(initial=-1)) + 1
 
-    def _apply(self, name, idx, sem_new, ins_new, parts=None, superpoints=None, reg=None) -> None:
+    def _apply(self, name, idx, sem_new, ins_new, parts=None, superpoints=None, reg=None, seeds=None) -> None:
+        """Record and make one change. A proposal leaves its labels unconfirmed, every other label
+        edit confirms the points it covers; a plain edit forgets the seeds of the instances it touches."""
         idx = np.asarray(idx, dtype=np.int64)
+        user = name not in ("propose", "granularity", "parts")
         if parts is None and superpoints is None:
             changed = (self.sem[idx] != sem_new) | (self.ins[idx] != ins_new)
+            if name == "region":  # a region click confirms what it selected, changed or not
+                changed |= ~self.confirmed[idx]
             idx, sem_new, ins_new = idx[changed], sem_new[changed], ins_new[changed]
-            if not len(idx):
+            if not len(idx) and seeds is None:
                 return
-        change = Change(name, idx, (self.sem[idx].copy(), self.ins[idx].copy()), (sem_new, ins_new), parts, superpoints, reg)
+        if seeds is None and name != "granularity":
+            touched = set(np.unique(self.ins[idx]).tolist()) | set(np.unique(ins_new).tolist())
+            seeds = {k: v for k, v in self.seeds.items() if k not in touched} if name != "propose" else {}
+        conf_before = self.confirmed[idx].copy()
+        conf_after = np.full(len(idx), True) if user else (np.zeros(len(idx), bool) if name == "propose" else conf_before)
+        change = Change(
+            name, idx, (self.sem[idx].copy(), self.ins[idx].copy()), (sem_new, ins_new), parts, superpoints, reg,
+            (conf_before, conf_after), None if seeds is None else (self.seeds, seeds),
+        )
         self._undo.append(change)
         del self._undo[:-MAX_UNDO]
         self._redo.clear()
@@ -282,6 +375,10 @@ class EditSession:
         sem, ins = change.after if forward else change.before
         self.sem[change.idx] = sem
         self.ins[change.idx] = ins
+        if change.confirmed is not None:
+            self.confirmed[change.idx] = change.confirmed[k]
+        if change.seeds is not None:
+            self.seeds = change.seeds[k]
         if change.parts is not None:
             self.parts = change.parts[k]
         if change.superpoints is not None:
@@ -308,6 +405,7 @@ class EditSession:
             "reg": np.float64(self.reg),
             "parts": np.array(json.dumps(list(self.parts))),
             "n": np.int64(self.scan.n),
+            "confirmed": self.confirmed.copy(),
         }
 
     def _restore(self, path: Path) -> None:
@@ -321,6 +419,8 @@ class EditSession:
                 self.parts = tuple(json.loads(str(z["parts"])))
                 self.superpoints = Superpoints(z["superpoints"].astype(np.int32), z["edges"].astype(np.int32))
                 self.reg = float(z["reg"])
+                if "confirmed" in z.files:
+                    self.confirmed = z["confirmed"].astype(bool)
         except (OSError, KeyError, ValueError) as exc:
             raise ScanError(f"{path}: the autosave cannot be read ({exc}); delete it to start over") from exc
         self._sp_index = _members(self.superpoints.labels)
@@ -368,54 +468,6 @@ def _components(sps: np.ndarray, edges: np.ndarray) -> np.ndarray:
     a = np.array(keep)
     graph = coo_matrix((np.ones(len(a)), (a[:, 0], a[:, 1])), shape=(len(sps), len(sps)))
     return connected_components(graph, directed=False)[1]
-
-
-class _Autosaver:
-    """Writes the newest state in a background thread, coalescing bursts of edits."""
-
-    def __init__(self, path: Path, delay: float = 0.5) -> None:
-        self.path = path
-        self.delay = delay  # quiet time before writing: a burst of clicks costs one compression
-        self._cond = threading.Condition()
-        self._pending: dict[str, np.ndarray] | None = None
-        self._busy = False
-        self._urgent = False
-        self._thread: threading.Thread | None = None
-
-    def schedule(self, arrays: dict[str, np.ndarray]) -> None:
-        with self._cond:
-            self._pending = arrays
-            if self._thread is None or not self._thread.is_alive():
-                self._thread = threading.Thread(target=self._run, name=f"autosave {self.path.name}", daemon=True)
-                self._thread.start()
-            self._cond.notify_all()
-
-    def flush(self) -> None:
-        with self._cond:
-            self._urgent = True
-            self._cond.notify_all()
-            while self._pending is not None or self._busy:
-                self._cond.wait(timeout=0.1)
-            self._urgent = False
-
-    def _run(self) -> None:
-        while True:
-            with self._cond:
-                if self._pending is None:
-                    self._cond.wait(timeout=5.0)
-                    if self._pending is None:
-                        self._thread = None
-                        return
-                deadline = time.monotonic() + self.delay
-                while not self._urgent and (left := deadline - time.monotonic()) > 0:
-                    self._cond.wait(timeout=left)
-                arrays, self._pending, self._busy = self._pending, None, True
-            try:
-                atomic_save_npz(self.path, **arrays)
-            finally:
-                with self._cond:
-                    self._busy = False
-                    self._cond.notify_all()
 
 
 class SessionRegistry:

@@ -40,14 +40,15 @@ CONCAVE = 10.0  # a concave crease (parts meet there) weighs this much more than
 BEND = 1.0  # affinity falls as exp(-BEND * (1 - cos angle)) across a convex bend
 COLOR = 8.0  # ... and as exp(-COLOR * |rgb difference| / 255 / sqrt 3)
 GAP = 2.0  # ... and as exp(-GAP * (d / median d - 1)) beyond the typical point spacing
-OTHER = 1.0  # extra size price (in units of lam) of points held by another instance
+OTHER = 4.0  # extra size price (in units of lam) of points held by another instance
+REMOVED = 50.0  # ... and of points in the region of one of the instance's negative clicks
 BASE = 2.0  # size refund (in units of lam) of points the instance held before its clicks
 PROB = 0.5  # weight of a detector's per-point log-odds, in affinity units per point
 LAMBDAS = np.geomspace(1e-3, 3.0, 28)  # size prices swept, in affinity units per point
 METHOD = "cut"  # "cut" or "walk"
+STAY = 0.02  # point-level refinement: tie of each band point to its atom-level side, per unit degree
 CREASE = 0.05  # point edges below this affinity split a superpoint into atoms
 MIN_ATOM = 5  # smaller pieces of a superpoint are specks, not atoms
-STAY = 0.5  # point-level refinement: price per band point of leaving its side (affinity units)
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,42 +142,57 @@ def region(
     base: np.ndarray | None = None,
     other: np.ndarray | None = None,
     logodds: np.ndarray | None = None,
+    price: float | None = None,
+    removed: np.ndarray | None = None,
+    grow_only: bool = False,
     method: str = METHOD,
     refine: bool = True,
-) -> np.ndarray:
-    """(N,) bool: the region of the instance seeded by `positive` point indices.
+) -> tuple[np.ndarray, float]:
+    """(mask (N,) bool, size price): the region of the instance seeded by `positive` point indices.
 
     `negative` point indices stay out; `base` (N,) bool points the instance held before its clicks,
     `other` (N,) bool points of other instances, `logodds` (N,) a detector's log(p / (1 - p)) for
-    the instance's part. `levels` are tried coarse to fine: the first where no superpoint holds
-    seeds of both signs is used."""
+    the instance's part. `price`: the size price of the instance's first click, which its later
+    clicks keep, so a positive seed only adds and a negative one only removes (nested min cuts);
+    None sweeps for the most stable region; with `grow_only` (a positive click) the sweep runs over
+    prices up to `price`, so the region only grows, to the most stable larger one. `removed` (N,) bool: the regions of the negative
+    clicks (`negative_region`), kept out unless a positive seed says otherwise. `levels` are tried
+    coarse to fine: the first where no atom holds seeds of both signs is used."""
     positive = np.asarray(positive, np.int64)
     negative = np.asarray(negative, np.int64)
-    if not len(positive):
-        return np.zeros(graph.n, bool)
-    chosen = levels[-1]
-    for lv in levels:
-        if not np.intersect1d(lv.labels[positive], lv.labels[negative]).size:
-            chosen = lv
-            break
+    if not len(positive) and (base is None or not base.any()):
+        return np.zeros(graph.n, bool), 0.0 if price is None else price
+    chosen = _fitting_level(levels, positive, negative, other, removed)
     lab = chosen.labels
-    s = chosen.count
-    grow, keep = _unaries(chosen, lab, s, base, other, logodds)
+    grow, keep = _unaries(chosen, lab, chosen.count, base, other, logodds, removed)
     pos_sp, neg_sp = np.unique(lab[positive]), np.unique(lab[negative])
     neg_sp = np.setdiff1d(neg_sp, pos_sp)
     solve = _cut_solve if method == "cut" else _walk_solve
-    inside = _most_stable(chosen, pos_sp, neg_sp, grow, keep, solve)
+    if price is None:
+        inside, price = _most_stable(chosen, pos_sp, neg_sp, grow, keep, solve, LAMBDAS)
+    elif grow_only:
+        inside, price = _most_stable(chosen, pos_sp, neg_sp, grow, keep, solve, np.r_[LAMBDAS[LAMBDAS < price], price])
+    else:
+        inside = solve(chosen, pos_sp, neg_sp, price * grow - keep)
     mask = inside[lab]
     if refine:
         mask = refine_points(graph, chosen, inside, mask, positive, negative)
-    return mask
+    return mask, float(price)
 
 
-def _unaries(lv: Level, lab, s, base, other, logodds) -> tuple[np.ndarray, np.ndarray]:
-    """Per superpoint: the size price factor (times lam) and a lam-free log-odds term (in > 0)."""
+def negative_region(graph: PointGraph, levels: list[Level], negative: np.ndarray, positive: np.ndarray) -> np.ndarray:
+    """(N,) bool: what a Ctrl-click takes away: the region its seed would select on its own (the
+    instance's positive seeds kept out), so one click removes a whole wrongly included piece."""
+    return region(graph, levels, np.asarray(negative, np.int64), np.asarray(positive, np.int64))[0]
+
+
+def _unaries(lv: Level, lab, s, base, other, logodds, removed=None) -> tuple[np.ndarray, np.ndarray]:
+    """Per atom: the size price factor (times lam) and a lam-free log-odds term (in > 0)."""
     grow = lv.size.copy()
     if other is not None:
         grow += OTHER * np.bincount(lab, other.astype(np.float64), s)
+    if removed is not None:
+        grow += REMOVED * np.bincount(lab, removed.astype(np.float64), s)
     if base is not None:
         grow -= BASE * np.bincount(lab, base.astype(np.float64), s)
     keep = np.zeros(s)
@@ -185,22 +201,41 @@ def _unaries(lv: Level, lab, s, base, other, logodds) -> tuple[np.ndarray, np.nd
     return grow, keep
 
 
-def _most_stable(lv: Level, pos_sp, neg_sp, grow, keep, solve) -> np.ndarray:
-    """The region optimal over the most grid prices, neither the seeds alone nor everything free."""
+def _fitting_level(levels: list[Level], positive, negative, other, removed) -> Level:
+    """The coarsest level whose atoms fit the seeds: no atom holds seeds of both signs, and no
+    positive seed sits in an atom mostly held by another instance or removed by a Ctrl-click
+    (such an atom straddles the border the click is about)."""
+    taken = None if other is None else other.astype(np.float64)
+    if removed is not None:
+        taken = removed.astype(np.float64) if taken is None else np.maximum(taken, removed)
+    for lv in levels:
+        if np.intersect1d(lv.labels[positive], lv.labels[negative]).size:
+            continue
+        if taken is not None and len(positive):
+            atoms_ = np.unique(lv.labels[positive])
+            share = np.bincount(lv.labels, taken, lv.count)[atoms_] / lv.size[atoms_]
+            if (share > 0.5).any():
+                continue
+        return lv
+    return levels[-1]
+
+
+def _most_stable(lv: Level, pos_sp, neg_sp, grow, keep, solve, prices) -> tuple[np.ndarray, float]:
+    """The region optimal over the most grid prices, neither the seeds alone nor everything free,
+    and the middle price of its run."""
     found: dict[bytes, list] = {}
-    for lam in LAMBDAS:
+    for lam in prices:
         inside = solve(lv, pos_sp, neg_sp, lam * grow - keep)
-        key = np.packbits(inside).tobytes()
-        found.setdefault(key, [inside, 0])[1] += 1
+        found.setdefault(np.packbits(inside).tobytes(), [inside, []])[1].append(lam)
     seeds_only = np.zeros(lv.count, bool)
     seeds_only[pos_sp] = True
     everything = np.ones(lv.count, bool)
     everything[neg_sp] = False
-    ranked = sorted(found.values(), key=lambda item: -item[1])
-    for inside, _ in ranked:
-        if not (np.array_equal(inside, seeds_only) or np.array_equal(inside, everything)):
-            return inside
-    return ranked[0][0] if len(ranked) == 1 else min((r[0] for r in ranked), key=lambda m: m.sum())
+    ranked = sorted(found.values(), key=lambda item: -len(item[1]))
+    pick = next((r for r in ranked if not (np.array_equal(r[0], seeds_only) or np.array_equal(r[0], everything))), None)
+    if pick is None:  # nothing between: the smaller of the two
+        pick = min(ranked, key=lambda r: r[0].sum())
+    return pick[0], float(np.sqrt(min(pick[1]) * max(pick[1])))
 
 
 def _cut_solve(lv: Level, pos_sp, neg_sp, price: np.ndarray) -> np.ndarray:
@@ -241,15 +276,18 @@ def _walk_solve(lv: Level, pos_sp, neg_sp, price: np.ndarray) -> np.ndarray:
 
 
 def refine_points(graph: PointGraph, lv: Level, inside: np.ndarray, mask: np.ndarray, positive, negative) -> np.ndarray:
-    """Move the border inside superpoints: a point-level min cut in the band of superpoints on
-    both sides of the superpoint cut; band points next to the rest keep their side."""
+    """Move the border inside atoms: a point-level random walker over the atoms on both sides of
+    the atom-level cut and those holding seeds of both signs. Band points next to the rest keep
+    their side (the walk's boundary values), seeds are fixed, and each point takes the side a walk
+    from it reaches first, so a border settles on the weakest surface between, with no pull
+    towards short borders (a min cut's bias, which cut single points off around a seed)."""
     pairs = lv.pairs
-    border = inside[pairs[:, 0]] != inside[pairs[:, 1]]
     lab = lv.labels
-    both = np.intersect1d(lab[positive], lab[negative]) if len(negative) else np.zeros(0, np.int64)
+    border = inside[pairs[:, 0]] != inside[pairs[:, 1]]
     band_sp = np.zeros(lv.count, bool)
     band_sp[pairs[border].ravel()] = True
-    band_sp[both] = True  # a superpoint holding seeds of both signs is always cut
+    if len(negative):
+        band_sp[np.intersect1d(lab[positive], lab[negative])] = True
     if not band_sp.any():
         return mask
     band = band_sp[lab]
@@ -258,27 +296,32 @@ def refine_points(graph: PointGraph, lv: Level, inside: np.ndarray, mask: np.nda
     local[idx] = np.arange(len(idx))
     e, aff = graph.edges, graph.affinity
     bu, bv = band[e[:, 0]], band[e[:, 1]]
-    g = maxflow.Graph[float](len(idx), int((bu & bv).sum()))
-    nodes = g.add_nodes(len(idx))
     inner = bu & bv
-    g.add_edges(nodes[local[e[inner, 0]]], nodes[local[e[inner, 1]]], aff[inner], aff[inner])
+    m = len(idx)
+    u, v, w = local[e[inner, 0]], local[e[inner, 1]], aff[inner]
+    weights = sparse.coo_matrix((np.r_[w, w], (np.r_[u, v], np.r_[v, u])), shape=(m, m)).tocsr()
+    # edges leaving the band: a pull towards the side of the point outside
+    pull_in, pull_out = np.zeros(m), np.zeros(m)
+    for leaving, col in ((bu & ~bv, 0), (bv & ~bu, 1)):
+        p, q = local[e[leaving, col]], e[leaving, 1 - col]
+        np.add.at(pull_in, p, aff[leaving] * mask[q])
+        np.add.at(pull_out, p, aff[leaving] * ~mask[q])
     here = mask[idx]
-    source, sink = STAY * here, STAY * ~here  # a border moves only where that saves cut
-    for a_in, b_out in ((bu & ~bv, 1), (bv & ~bu, 0)):  # edges leaving the band tie to that side
-        p, q = e[a_in, 1 - b_out], e[a_in, b_out]
-        side = mask[q]
-        np.add.at(source, local[p[side]], aff[a_in][side])
-        np.add.at(sink, local[p[~side]], aff[a_in][~side])
-    big = float(aff.sum() + 1.0)
-    for seeds, to in ((positive, source), (negative, sink)):
-        seeds = seeds[band[seeds]]
-        to[local[seeds]] = big
-    neg_band = negative[band[negative]]
-    source[local[neg_band]] = 0.0
-    g.add_grid_tedges(nodes, source, sink)
-    g.maxflow()
+    pull_in += STAY * graph.degree[idx] * here  # a weak tie to the atom-level side: a band that
+    pull_out += STAY * graph.degree[idx] * ~here  # covers everything still has both sides
+    value = np.full(m, np.nan)
+    value[local[positive[band[positive]]]] = 1.0
+    value[local[negative[band[negative]]]] = 0.0
+    free = np.isnan(value)
+    fixed = ~free
+    deg = np.asarray(weights.sum(axis=1)).ravel() + pull_in + pull_out
+    lap = (sparse.diags(deg + 1e-9) - weights).tocsr()
+    rhs = pull_in[free] + weights[free][:, fixed] @ value[fixed]
+    solved = value.copy()
+    if free.any():
+        solved[free] = spsolve(lap[free][:, free].tocsc(), rhs)
     out = mask.copy()
-    out[idx] = g.get_grid_segments(nodes) == 0
+    out[idx] = solved > 0.5
     return out
 
 
@@ -286,3 +329,49 @@ def part_logodds(probabilities: np.ndarray, part: int, eps: float = 1e-3) -> np.
     """(N,) log(p / (1 - p)) of `part` from (N, parts) per-point probabilities, clipped."""
     p = np.clip(probabilities[:, part].astype(np.float64), eps, 1 - eps)
     return np.log(p / (1 - p))
+
+
+LEVEL_REGS = (0.2, 0.05, 0.015)  # granularities computed per scan for region clicks, coarse to fine
+
+
+def compute_levels(scan: Scan, regs: tuple[float, ...] = LEVEL_REGS, known: dict | None = None) -> list[Superpoints]:
+    """Superpoints at a few granularities, coarse to fine: once per scan, in the background.
+    `known` {reg: Superpoints} are reused (the scene's own cut)."""
+    from pipeline.superpoints import compute_superpoints
+
+    known = known or {}
+    return [known[r] if r in known else compute_superpoints(scan, reg=r) for r in sorted(regs, reverse=True)]
+
+
+class RegionCache:
+    """A scan's point graph and the Level of each superpoint partition, built on first use."""
+
+    def __init__(self) -> None:
+        self._scan: Scan | None = None
+        self._graph: PointGraph | None = None
+        self._levels: dict[int, tuple[Superpoints, Level]] = {}
+
+    def get(self, scan: Scan, partitions: list[Superpoints]) -> tuple[PointGraph, list[Level]]:
+        if self._scan is not scan:
+            self._scan, self._graph, self._levels = scan, point_graph(scan), {}
+        out = []
+        for sp in partitions:
+            hit = self._levels.get(id(sp))
+            if hit is None or hit[0] is not sp:
+                hit = (sp, level(self._graph, sp))
+                self._levels[id(sp)] = hit
+            out.append(hit[1])
+        return self._graph, out
+
+
+def prototype_probabilities(prompt, scan: Scan, superpoints: Superpoints, parts) -> np.ndarray:
+    """(N, parts) per-point part probabilities of the prototype detector's superpoint classifier
+    (its MLP's softmax; parts it never saw get 0). None when the prompt is not a prototype's."""
+    from pipeline.detectors.prototype import _forward, superpoint_features
+
+    if prompt is None or "w0" not in prompt.tensors:
+        return None
+    known = list(prompt.meta.get("parts", []))
+    probs = _forward(prompt.tensors, superpoint_features(scan, superpoints))
+    cols = [probs[:, known.index(p) + 1] if p in known else np.zeros(superpoints.count) for p in parts]
+    return np.stack(cols, axis=1)[superpoints.labels].astype(np.float32)

@@ -123,7 +123,7 @@ def test_set_parts_follows_names(scan):
     assert s.parts == ("leg", "seat") and (s.sem[s.points_of([0])] == 0).all()
 
 
-def test_granularity_keeps_labels_by_majority_and_undoes(scan):
+def test_granularity_keeps_labels_and_undoes(scan):
     s = session(scan, reg=0.25)
     coarse = s.superpoints.count
     s.assign(np.unique(s.superpoints.labels), part=1)
@@ -132,6 +132,49 @@ def test_granularity_keeps_labels_by_majority_and_undoes(scan):
     assert (s.sem == 1).all()
     s.undo()
     assert s.superpoints.count == coarse and s.reg == 0.25
+
+
+def test_granularity_never_changes_a_label_even_of_a_part_a_coarse_cut_swallows(scan):
+    s = session(scan, reg=0.1)
+    s.assign(np.unique(s.superpoints.labels), part=1)  # everything "seat"
+    small = int(s.superpoints.labels[5])
+    wheel = s.assign([small], part=0)  # a small "leg" of one fine superpoint
+    pts = s.points_of([small])
+    sem, ins = s.sem.copy(), s.ins.copy()
+    s.set_granularity(0.5)  # coarse: the small part lies inside one big superpoint
+    big = s.superpoints.labels[pts[0]]
+    assert len(s.points_of([big])) > 2 * len(pts)
+    assert (s.sem == sem).all() and (s.ins == ins).all()  # labels are per point: nothing moved
+    s.set_granularity(0.1)  # back: the small part is intact
+    assert (s.sem[pts] == 0).all() and (s.ins[pts] == wheel).all() and (s.sem == sem).all()
+    s.assign([s.superpoint_at(int(pts[0]))], part=0, instance=wheel)  # a plain click selects by the current cut
+    assert (s.ins[pts] == wheel).all()
+
+
+def test_the_next_instance_is_right_after_an_undo(scan):
+    s = session(scan)
+    a = s.assign([0], part=0)
+    b = s.assign([1], part=0)
+    assert s.next_instance(b) == b  # the active instance while it has points
+    s.undo()
+    s.undo()  # both gone: the active id 1 no longer exists
+    nxt = s.next_instance(b)
+    assert nxt == a == 0 and s.assign([2], part=0, instance=b) == nxt
+
+
+def test_confirmed_mask_tells_edited_labels_from_proposed(scan, tmp_path):
+    s = session(scan, tmp_path)
+    sem = np.where(scan.xyz[:, 0] < 0, 0, 1).astype(np.int32)
+    s.set_segmentation(Segmentation(sem, sem.copy(), np.array([0, 1], np.int32), np.ones(2, np.float32), ("leg", "seat")))
+    assert not s.confirmed_mask().any()  # proposed, not confirmed
+    s.assign([0], part=1)
+    pts = s.points_of([0])
+    mask = s.confirmed_mask()
+    assert mask[pts].all() and mask.sum() == len(pts)
+    s.flush()
+    assert (session(scan, tmp_path).confirmed_mask() == mask).all()  # the autosave keeps it
+    s.undo()
+    assert not s.confirmed_mask().any()
 
 
 def test_majority_labels():

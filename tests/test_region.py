@@ -86,7 +86,7 @@ def test_one_click_selects_one_box(scene, method):
     levels = [rg.level(graph, superpoints_of(scan, patch))]
     for b in (0, 1):
         seed = seed_of(scan, (box == b) & (patch % 100 // 4 == 5))  # the front face's middle
-        got = rg.region(graph, levels, seed, method=method)
+        got = rg.region(graph, levels, seed, method=method)[0]
         assert iou(got, box == b) > 0.97, (b, iou(got, box == b))
 
 
@@ -95,10 +95,11 @@ def test_negative_click_removes_a_wrongly_included_piece(scene):
     levels = [rg.level(graph, superpoints_of(scan, patch))]
     seed = seed_of(scan, (box == 0) & (patch // 4 == 5))
     base = np.ones(scan.n, bool)  # a proposal that merged both boxes into one instance
-    first = rg.region(graph, levels, seed, base=base)
+    first, price = rg.region(graph, levels, seed, base=base)
     assert (first & (box == 1)).mean() / (box == 1).mean() > 0.9  # the proposal's wrong box is kept
     neg = seed_of(scan, (box == 1) & (patch % 100 // 4 == 5))
-    second = rg.region(graph, levels, seed, neg, base=base)
+    removed = rg.negative_region(graph, levels, neg, seed)  # what the Ctrl-click takes away
+    second = rg.region(graph, levels, seed, neg, base=base, price=price, removed=removed)[0]
     assert iou(second, box == 0) > 0.97, iou(second, box == 0)
 
 
@@ -111,7 +112,7 @@ def test_a_superpoint_the_cut_runs_through_is_split_at_point_level(scene):
     patch = np.where(straddle, 999, patch)
     levels = [rg.level(graph, superpoints_of(scan, patch))]
     seed = seed_of(scan, (box == 1) & (patch % 100 // 4 == 5))
-    got = rg.region(graph, levels, seed)
+    got = rg.region(graph, levels, seed)[0]
     assert iou(got, box == 1) > 0.99
     assert got[straddle & (box == 1)].all() and not got[straddle & (box == 0)].any()
 
@@ -124,6 +125,6 @@ def test_the_coarsest_level_that_separates_the_seeds_is_used(scene):
     left, right = front & (scan.xyz[:, 0] < np.median(scan.xyz[front, 0])), front & (scan.xyz[:, 0] > np.median(scan.xyz[front, 0]))
     pos, neg = seed_of(scan, left), seed_of(scan, right)
     assert levels[0].labels[pos] == levels[0].labels[neg]
-    got = rg.region(graph, levels, pos, neg)
+    got = rg.region(graph, levels, pos, neg)[0]
     assert got[pos].all() and not got[neg].any()
-    assert iou(rg.region(graph, levels[:1], pos), box == 0) > 0.97  # alone, the coarse level finds box A
+    assert iou(rg.region(graph, levels[:1], pos)[0], box == 0) > 0.97  # alone, the coarse level finds box A

@@ -1,0 +1,125 @@
+"""A simulated annotator that clicks as AGILE3D's evaluation does, through region clicks.
+
+For each ground-truth part instance (largest first): while its IoU is under the target and it has
+had fewer than MAX_CLICKS clicks, click the point of the largest error region (missed or wrongly
+included points, connected over the kNN graph) that lies farthest from that region's border;
+positive when the point belongs to the instance, negative (a Ctrl-click) otherwise. Only where to
+click reads the ground truth; what a click does is `EditSession.region_click`, the code the UI
+runs. Proposed instances that match no ground-truth instance are then removed by negative clicks
+(they would teach the store a wrong part).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+TARGET_IOU = 0.9
+MAX_CLICKS = 20  # per instance, as AGILE3D's evaluation
+THRESHOLDS = (0.8, 0.85, 0.9)
+JUNK_CLICKS = 3  # negative clicks spent at most on a proposed instance that matches nothing
+JUNK_MIN = 0.002  # a proposed instance under this share of the points is not worth a click
+
+
+@dataclass
+class Outcome:
+    """Clicks of one labeling: per ground-truth instance and in all."""
+
+    clicks: int = 0
+    instance_clicks: list[int] = field(default_factory=list)
+    noc: dict[float, list[int]] = field(default_factory=lambda: {t: [] for t in THRESHOLDS})
+    iou1: list[float] = field(default_factory=list)  # IoU after the instance's first click (or none needed)
+    final_iou: list[float] = field(default_factory=list)
+
+
+def annotate_regions(session, gt_sem: np.ndarray, gt_ins: np.ndarray, edges: np.ndarray, target: float = TARGET_IOU) -> Outcome:
+    """Label `session` towards the ground truth with region clicks; `edges` (E, 2) the scan's kNN graph."""
+    out = Outcome()
+    xyz = session.scan.xyz
+    count = int(gt_ins.max()) + 1 if gt_ins.size else 0
+    sizes = np.bincount(gt_ins[gt_ins >= 0], minlength=count)
+    claimed: set[int] = set()
+    for g in np.argsort(-sizes, kind="stable"):
+        truth = gt_ins == g
+        part = int(gt_sem[truth][0])
+        instance = _best_instance(session, truth, part, claimed)
+        ious = [_iou(session.ins == instance, truth) if instance is not None else 0.0]
+        while ious[-1] < target and len(ious) <= MAX_CLICKS:
+            held = session.ins == instance if instance is not None else np.zeros(len(truth), bool)
+            point = click_point(xyz, edges, truth ^ held)
+            got = session.region_click(point, part, instance, negative=not truth[point])
+            instance = got if got >= 0 else instance
+            ious.append(_iou(session.ins == instance, truth) if instance is not None else 0.0)
+        if instance is not None:
+            claimed.add(int(instance))
+        clicks = len(ious) - 1
+        out.clicks += clicks
+        out.instance_clicks.append(clicks)
+        for t in THRESHOLDS:
+            reached = [k for k, v in enumerate(ious) if v >= t]
+            out.noc[t].append(reached[0] if reached else MAX_CLICKS)
+        out.iou1.append(round(float(ious[min(1, clicks)]), 4))
+        out.final_iou.append(round(float(ious[-1]), 4))
+    # the instances no ground truth claimed: remove them (negative clicks on each)
+    for junk in sorted(set(np.unique(session.ins[session.ins >= 0]).tolist()) - claimed):
+        for _ in range(JUNK_CLICKS):
+            held = session.ins == junk
+            if held.mean() < JUNK_MIN:
+                break
+            session.region_click(click_point(xyz, edges, held), int(session.sem[held][0]), junk, negative=True)
+            out.clicks += 1
+    # re-solving one instance may have taken points of a finished one: final IoUs as pushed
+    return out
+
+
+def click_point(xyz: np.ndarray, edges: np.ndarray, error: np.ndarray) -> int:
+    """The point of the largest connected error region farthest from the region's border."""
+    idx = np.flatnonzero(error)
+    if not len(idx):
+        return 0
+    keep = error[edges[:, 0]] & error[edges[:, 1]]
+    n = len(error)
+    graph = sparse.coo_matrix((np.ones(int(keep.sum())), (edges[keep, 0], edges[keep, 1])), shape=(n, n))
+    comp = connected_components(graph, directed=False)[1][idx]
+    biggest = np.bincount(comp).argmax()
+    inside = idx[comp == biggest]
+    outside = np.ones(n, bool)
+    outside[inside] = False
+    if not outside.any():
+        return int(inside[0])
+    dist, _ = cKDTree(xyz[outside]).query(xyz[inside])
+    return int(inside[np.argmax(dist)])
+
+
+def _best_instance(session, truth: np.ndarray, part: int, claimed: set[int]) -> int | None:
+    """The unclaimed instance of `part` overlapping the ground-truth instance most (None: none)."""
+    ins = session.ins[truth & (session.sem == part)]
+    ins = ins[ins >= 0]
+    if not len(ins):
+        return None
+    ids, counts = np.unique(ins, return_counts=True)
+    for k in np.argsort(-counts, kind="stable"):
+        if int(ids[k]) not in claimed:
+            return int(ids[k])
+    return None
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = int((a | b).sum())
+    return float((a & b).sum() / union) if union else 1.0
+
+
+def summary(outcomes: list[Outcome]) -> dict:
+    """Clicks per part instance, NoC@80/85/90 per instance and IoU after one click, over labelings."""
+    inst = sum(len(o.instance_clicks) for o in outcomes)
+    if not inst:
+        return {}
+    row = {"clicks_per_instance": round(sum(o.clicks for o in outcomes) / inst, 3)}
+    for t in THRESHOLDS:
+        row[f"noc{round(t * 100)}"] = round(float(np.mean([v for o in outcomes for v in o.noc[t]])), 3)
+    row["iou1"] = round(float(np.mean([v for o in outcomes for v in o.iou1])), 4)
+    return row

@@ -1,0 +1,59 @@
+"""Autosave of the editing model: the newest labels written in a background thread."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.atomic import atomic_save_npz
+
+
+class Autosaver:
+    """Writes the newest state in a background thread, coalescing bursts of edits."""
+
+    def __init__(self, path: Path, delay: float = 0.5) -> None:
+        self.path = path
+        self.delay = delay  # quiet time before writing: a burst of clicks costs one compression
+        self._cond = threading.Condition()
+        self._pending: dict[str, np.ndarray] | None = None
+        self._busy = False
+        self._urgent = False
+        self._thread: threading.Thread | None = None
+
+    def schedule(self, arrays: dict[str, np.ndarray]) -> None:
+        with self._cond:
+            self._pending = arrays
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._run, name=f"autosave {self.path.name}", daemon=True)
+                self._thread.start()
+            self._cond.notify_all()
+
+    def flush(self) -> None:
+        with self._cond:
+            self._urgent = True
+            self._cond.notify_all()
+            while self._pending is not None or self._busy:
+                self._cond.wait(timeout=0.1)
+            self._urgent = False
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                if self._pending is None:
+                    self._cond.wait(timeout=5.0)
+                    if self._pending is None:
+                        self._thread = None
+                        return
+                deadline = time.monotonic() + self.delay
+                while not self._urgent and (left := deadline - time.monotonic()) > 0:
+                    self._cond.wait(timeout=left)
+                arrays, self._pending, self._busy = self._pending, None, True
+            try:
+                atomic_save_npz(self.path, **arrays)
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()

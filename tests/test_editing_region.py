@@ -1,0 +1,71 @@
+"""Region clicks through the editing model: one undo step, seeds per instance, proposals, confirmation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_region import iou, seed_of, superpoints_of, two_boxes
+
+from app.editing import EditSession
+from pipeline.segmentation import Segmentation
+
+
+@pytest.fixture(scope="module")
+def boxes():
+    scan, box, patch = two_boxes()
+    return scan, box, patch, superpoints_of(scan, patch)
+
+
+def front(box, patch, b):
+    return (box == b) & (patch % 100 // 4 == 5)
+
+
+def test_a_region_click_selects_the_box_in_one_undo_step(boxes):
+    scan, box, patch, sp = boxes
+    s = EditSession(scan, sp, parts=("top", "base"))
+    inst = s.region_click(int(seed_of(scan, front(box, patch, 1))[0]), part=0)
+    assert iou(s.ins == inst, box == 1) > 0.97 and (s.sem[s.ins == inst] == 0).all()
+    assert s.confirmed_mask()[box == 1].all()
+    assert s.undo() and (s.ins == -1).all() and not s.can_undo and not s.confirmed_mask().any()
+    assert s.redo() and iou(s.ins == inst, box == 1) > 0.97
+
+
+def test_a_ctrl_click_removes_a_wrongly_proposed_piece_and_undo_restores_it(boxes):
+    scan, box, patch, sp = boxes
+    s = EditSession(scan, sp, parts=("top", "base"))
+    both = np.zeros(scan.n, np.int32)  # a proposal that merged the two boxes into one "base"
+    s.set_segmentation(Segmentation(both + 1, both, np.array([1], np.int32), np.ones(1, np.float32), ("top", "base")))
+    inst = s.region_click(int(seed_of(scan, front(box, patch, 0))[0]), part=1, instance=0)
+    assert inst == 0 and (s.ins == 0).mean() > 0.95  # the proposal is kept where the click says nothing
+    s.region_click(int(seed_of(scan, front(box, patch, 1))[0]), part=1, instance=inst, negative=True)
+    assert iou(s.ins == inst, box == 0) > 0.97 and (s.sem[box == 1] == -1).all()
+    s.undo()
+    assert (s.ins == 0).mean() > 0.95
+
+
+def test_clicks_on_one_instance_re_solve_only_it(boxes):
+    scan, box, patch, sp = boxes
+    s = EditSession(scan, sp, parts=("top", "base"))
+    a = s.region_click(int(seed_of(scan, front(box, patch, 0))[0]), part=1)
+    b = s.region_click(int(seed_of(scan, front(box, patch, 1))[0]), part=0)
+    assert a != b and iou(s.ins == a, box == 0) > 0.97 and iou(s.ins == b, box == 1) > 0.97
+    before = s.ins == a
+    s.region_click(int(seed_of(scan, (box == 1) & (patch % 100 // 4 == 4))[0]), part=0, instance=b)  # B's back face
+    assert ((s.ins == a) == before).all() and iou(s.ins == b, box == 1) > 0.97
+    assert len(s.seeds[b].positive) == 2 and len(s.seeds[a].positive) == 1
+
+
+def test_a_negative_click_without_an_instance_does_nothing(boxes):
+    scan, box, patch, sp = boxes
+    s = EditSession(scan, sp, parts=("top", "base"))
+    assert s.region_click(0, part=0, negative=True) == -1 and not s.can_undo
+
+
+def test_a_plain_edit_forgets_the_seeds_of_the_instances_it_touches(boxes):
+    scan, box, patch, sp = boxes
+    s = EditSession(scan, sp, parts=("top", "base"))
+    a = s.region_click(int(seed_of(scan, front(box, patch, 1))[0]), part=0)
+    s.erase([int(sp.labels[np.flatnonzero(box == 1)[0]])])  # the plain one-superpoint tool
+    assert a not in s.seeds
+    s.undo()
+    assert a in s.seeds
