@@ -43,7 +43,7 @@ GAP = 2.0  # ... and as exp(-GAP * (d / median d - 1)) beyond the typical point 
 OTHER = 4.0  # extra size price (in units of lam) of points held by another instance
 REMOVED = 50.0  # ... and of points in the region of one of the instance's negative clicks
 BASE = 2.0  # size refund (in units of lam) of points the instance held before its clicks
-PROB = 0.5  # weight of a detector's per-point log-odds, in affinity units per point
+PROB = 0.3  # a detector's per-point log-odds lower the size price by this share each
 LAMBDAS = np.geomspace(1e-3, 3.0, 28)  # size prices swept, in affinity units per point
 METHOD = "cut"  # "cut" or "walk"
 STAY = 0.02  # point-level refinement: tie of each band point to its atom-level side, per unit degree
@@ -195,10 +195,9 @@ def _unaries(lv: Level, lab, s, base, other, logodds, removed=None) -> tuple[np.
         grow += REMOVED * np.bincount(lab, removed.astype(np.float64), s)
     if base is not None:
         grow -= BASE * np.bincount(lab, base.astype(np.float64), s)
-    keep = np.zeros(s)
-    if logodds is not None:
-        keep = PROB * np.bincount(lab, np.asarray(logodds, np.float64), s)
-    return grow, keep
+    if logodds is not None:  # the detector's belief scales the size price: cheap where it sees the part
+        grow -= PROB * np.bincount(lab, np.asarray(logodds, np.float64), s)
+    return grow, np.zeros(s)
 
 
 def _fitting_level(levels: list[Level], positive, negative, other, removed) -> Level:

@@ -41,9 +41,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--orders", type=int, default=1, help="label the shapes in this many orders (the file order, then seeded shuffles)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the shuffled orders")
     parser.add_argument("--json", dest="json_path", default=None, help="write the per-shape table as JSON")
+    parser.add_argument(
+        "--annotator", choices=("region", "superpoint"), default="region",
+        help="region: AGILE3D-style region clicks (app.annotator); superpoint: the plain one-superpoint click tool",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
+    from app.commands.simulate_region import instance_buckets, print_instance_buckets, simulate_regions
     from pipeline.atomic import atomic_write_bytes
     from pipeline.detectors import DEFAULT_SPEC
     from pipeline.errors import ScanError
@@ -69,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
             log = print if args.orders == 1 else (lambda line, k=k: print(f"order {k}: {line}"))
             picked = [int(i) for i in order]
             shapes = [scans[i] for i in picked]
-            for row in simulate(shapes, [ids[i] for i in picked], args.category, spec, folder, log, scenes, scratch):
+            sim = simulate if args.annotator == "superpoint" else simulate_regions
+            for row in sim(shapes, [ids[i] for i in picked], args.category, spec, folder, log, scenes, scratch):
                 rows.append({**row, "order": k})
     result = {
         "category": args.category,
@@ -80,7 +86,10 @@ def run(args: argparse.Namespace) -> int:
         "mean_scratch_clicks": round(statistics.mean(r["scratch_clicks"] for r in rows), 2),
         "by_store_size": by_store_size(rows),
         "trend": trend(rows),
+        "annotator": args.annotator,
     }
+    if args.annotator == "region":
+        result["per_instance"] = instance_buckets(rows)
     if args.orders == 1:
         print(f"{'shape':<24}{'clicks':>8}{'from nothing':>14}{'instances':>11}{'start mIoU':>12}")
         for r in rows:
@@ -98,6 +107,8 @@ def run(args: argparse.Namespace) -> int:
         f"mean clicks {result['mean_clicks']:.1f} over {len(rows)} labelings ({args.category}, {spec});"
         f" {result['mean_scratch_clicks']:.1f} labeling each from nothing"
     )
+    if args.annotator == "region":
+        print_instance_buckets(result["per_instance"])
     if args.json_path:
         atomic_write_bytes(args.json_path, (json.dumps(result, indent=1) + "\n").encode())
     return 0
