@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import tempfile
 from pathlib import Path
 
@@ -47,7 +48,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _bar_log(bar, prefix: str):
+    """simulate()'s log printed above the tqdm bar; its one line per labeled shape moves the bar."""
+
+    def log(line: str) -> None:
+        bar.write(prefix + line, file=sys.stdout)
+        if " from nothing (" in line:
+            bar.update(1)
+
+    return log
+
+
 def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
     from app.commands.simulate_region import instance_buckets, print_instance_buckets, simulate_regions
     from pipeline.atomic import atomic_write_bytes
     from pipeline.detectors import DEFAULT_SPEC
@@ -67,16 +81,18 @@ def run(args: argparse.Namespace) -> int:
     scenes: dict[str, object] = {}  # each shape's views and superpoints, shared by the orders
     scratch: dict[str, int] = {}  # each shape's from-nothing clicks, the same in every order
     rows = []
+    bar = tqdm(total=len(files) * len(orders), desc="simulate", unit="shape", file=sys.stderr)
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(args.project) if args.project else Path(tmp)
         for k, order in enumerate(orders):
             folder = base / ("simulate" if args.orders == 1 else f"simulate-order{k}")
-            log = print if args.orders == 1 else (lambda line, k=k: print(f"order {k}: {line}"))
+            log = _bar_log(bar, "" if args.orders == 1 else f"order {k}: ")
             picked = [int(i) for i in order]
             shapes = [scans[i] for i in picked]
             sim = simulate if args.annotator == "superpoint" else simulate_regions
             for row in sim(shapes, [ids[i] for i in picked], args.category, spec, folder, log, scenes, scratch):
                 rows.append({**row, "order": k})
+    bar.close()
     result = {
         "category": args.category,
         "detector": spec,
