@@ -129,6 +129,7 @@ class Controller(ToolActions):
             labels=(scan.sem, scan.ins) if scan.labeled else None,
         )
         session.on_change(lambda s, key=key: self.session_changed(key))
+        threading.Thread(target=session.prepare_regions, name=f"region levels {key}", daemon=True).start()
         return session
 
     def session_changed(self, key: str) -> None:
@@ -221,6 +222,7 @@ class Controller(ToolActions):
     # ------------------------------------------------------------ actions: propose, store, export, review
     def propose(self, view: ClientView, progress: Callable[[float, str], None] = lambda f, s: None):
         """Run detection + lifting with the project's detector and the category's newest prompt."""
+        from pipeline.region import prototype_probabilities
         from pipeline.scene import propose
 
         session, category = view.session, view.category
@@ -237,6 +239,7 @@ class Controller(ToolActions):
         progress(0.55, f"detecting and lifting (prompt {'v' + str(version) if version is not None else 'none'})")
         detections, segmentation = propose(scene, session.parts, detector, prompt)
         session.set_segmentation(segmentation)
+        session.set_probabilities(prototype_probabilities(prompt, scene.scan, scene.superpoints, session.parts))
         view.active_instance = None
         progress(1.0, f"{segmentation.instances} instances from {detections.m} boxes")
         return detections, segmentation, version

@@ -20,7 +20,7 @@ from app.labels import _components, _members, global_instances, majority_labels 
 from pipeline.errors import ScanError
 from pipeline.scan import Scan
 from pipeline.segmentation import Segmentation
-from pipeline.region import RegionCache, negative_region, part_logodds
+from pipeline.region import RegionCache, compute_levels, negative_region, part_logodds
 from pipeline.region import region as region_of
 from pipeline.superpoints import Superpoints
 
@@ -302,6 +302,13 @@ class EditSession:
         per scan in the background; until then region clicks use the current superpoints)."""
         with self.lock:
             self.levels = [lv for lv in levels if lv.labels.shape == (self.scan.n,)]
+
+    def prepare_regions(self) -> None:
+        """Compute the region levels and graphs (seconds on a large scan): run in a background
+        thread once the scan is on screen; region clicks before it ends use the current cut."""
+        levels = compute_levels(self.scan, known={round(self.reg, 6): self.superpoints})
+        self._regions.get(self.scan, levels)
+        self.set_levels(levels)
 
     def set_probabilities(self, probabilities: np.ndarray | None) -> None:
         """(N, parts) per-point part probabilities of the detector (None: geometry only)."""

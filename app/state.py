@@ -47,7 +47,7 @@ class ClientView:
     mode: str = "part"
     active_part: int = 0
     active_instance: int | None = None
-    tool: str = "paint"  # paint | erase | merge | split | pick
+    tool: str = "region"  # region | paint | erase | merge | split | pick
     pending: list[int] = field(default_factory=list)  # instances clicked for merge
     shown: np.ndarray | None = None  # indices of points on screen (hide / isolate)
     focus: np.ndarray | None = None  # points the camera should frame (None: the whole scan)

@@ -10,7 +10,7 @@ from app.picking import Camera, pick_ray, select_rect
 from app.state import ClientView
 from pipeline.errors import ScanError
 
-TOOLS = ("paint", "erase", "pick", "merge", "split")
+TOOLS = ("region", "paint", "erase", "pick", "merge", "split")  # region: the default click
 
 
 class ToolActions:
@@ -25,6 +25,8 @@ class ToolActions:
         if point is None:
             return None
         sp = session.superpoint_at(point)
+        if view.tool == "region":
+            return self.region_click(view, point, negative=erase)
         tool = "erase" if erase else view.tool
         if tool == "erase":
             session.erase([sp])
@@ -50,6 +52,25 @@ class ToolActions:
             if not session.parts:
                 raise ScanError(f"{view.key}: type the part names first, then click to assign")
             view.active_instance = session.assign([sp], view.active_part, view.active_instance)
+        return point
+
+    def region_click(self, view: ClientView, point: int, negative: bool = False) -> int:
+        """Region tool: a click selects the whole region of the active instance's part around it
+        (a click on another instance of the active part continues that one); a Ctrl-click takes
+        the region under it out of the active instance (or, with none, out of the one under it). One undo step each (EditSession.region_click)."""
+        session = view.session
+        if not session.parts:
+            raise ScanError(f"{view.key}: type the part names first, then click to select a part")
+        under = session.instance_at(point)
+        part = view.active_part
+        if under >= 0 and int(session.sem[point]) == part and not negative:
+            view.active_instance = under
+        if negative and under >= 0 and session.next_instance(view.active_instance) != view.active_instance:
+            view.active_instance, part = under, int(session.sem[point])  # no active instance: the one under it
+        got = session.region_click(point, part, view.active_instance, negative=negative)
+        if got >= 0:
+            view.active_instance = got
+        view.emit("active")
         return point
 
     def pick(self, view: ClientView, origin, direction) -> int | None:
@@ -97,8 +118,8 @@ class ToolActions:
     def choose_part(self, view: ClientView, index: int) -> None:
         if view.session is not None and 0 <= index < len(view.session.parts):
             view.active_part, view.active_instance = index, None
-            if view.tool != "paint":
-                self.set_tool(view, "paint")
+            if view.tool not in ("paint", "region"):
+                self.set_tool(view, "region")
             view.emit("active")
 
     def new_instance(self, view: ClientView) -> None:

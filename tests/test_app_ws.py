@@ -115,6 +115,8 @@ def test_click_assigns_ctrl_click_erases_undo_redo(studio):
     before = c.colors()
     c.set_value("Active part", "5 wheel")
     c.wait(lambda: studio.views and next(iter(studio.views.values())).active_part == 4, 5, "active part set")
+    c.set_value("Tool", "paint")  # the plain one-superpoint click (region is the default tool)
+    c.wait(lambda: next(iter(studio.views.values())).tool == "paint", 5, "paint tool")
     c.click_scene(origin, direction)
     c.wait(lambda: (s.sem[members] == 4).all(), 10, "assignment")
     c.wait(lambda: changed(c, before), 10, "recolor")
@@ -267,6 +269,8 @@ def test_two_tabs_share_one_session(studio):
     s = session_of(studio, a)
     point, origin, direction = front_point(a, studio)
     before_b = b.colors()
+    a.set_value("Tool", "paint")  # Ctrl+click erases one superpoint with the plain tool
+    a.wait(lambda: "Tool: paint" in a.texts(), 5, "the paint tool")
     a.click_scene(origin, direction, modifier="cmd/ctrl")
     b.wait(lambda: changed(b, before_b), 10, "the other tab's recolor")
     assert (s.sem[s.points_of([s.superpoint_at(point)])] == -1).all()

@@ -22,7 +22,11 @@ def build(controller, view) -> None:
         g["color"] = gui.add_dropdown("Color by", palette.COLOR_MODES, initial_value="part")
     with gui.add_folder("Edit"):
         g["tool"] = gui.add_button_group("Tool", TOOLS)
-        g["help"] = gui.add_markdown("Click: apply tool. Ctrl+click: erase. Shift+drag: assign a rectangle.")
+        g["help"] = gui.add_markdown(
+            "**Region** (default): click = the whole instance of the active part under the click; more clicks add to it;"
+            " Ctrl+click = take the region under the click out of it. *New instance* starts the next one."
+            " **Paint**: click = one superpoint, Ctrl+click = erase it. Shift+drag: a rectangle."
+        )
         g["undo"] = gui.add_button("Undo", icon=viser.Icon.ARROW_BACK_UP, disabled=True)
         g["redo"] = gui.add_button("Redo", icon=viser.Icon.ARROW_FORWARD_UP, disabled=True)
         g["granularity"] = gui.add_slider("Granularity", GRANULARITY[0], GRANULARITY[1], 0.01, DEFAULT_REG,

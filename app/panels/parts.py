@@ -70,7 +70,10 @@ def build(controller, view) -> None:
                 f'<span style="width:14px;height:14px;border-radius:3px;background:{color};display:inline-block"></span>'
                 f"{i + 1}. {escape(name)} <span style='color:#777'>({counts.get(i, 0)} inst.)</span></div>"
             )
-        nxt = "new instance" if view.active_instance is None else f"instance {view.active_instance}"
+        nxt = "new instance"
+        if view.session is not None:  # the id the next click really gets, also after an undo
+            number = view.session.next_instance(view.active_instance)
+            nxt = f"instance {number}" if number == view.active_instance else f"new instance {number}"
         rows.append(f"<div style='font-size:12px;color:#555;margin-top:4px'>Tool: {view.tool}; next click: {nxt}</div>")
         g["legend"].content = "".join(rows)
 
