@@ -25,6 +25,7 @@ METHOD for which is the default and why.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import maxflow
@@ -346,11 +347,16 @@ class RegionCache:
     """A scan's point graph and the Level of each superpoint partition, built on first use."""
 
     def __init__(self) -> None:
+        self._lock = threading.Lock()  # the background warm-up and a click may meet
         self._scan: Scan | None = None
         self._graph: PointGraph | None = None
         self._levels: dict[int, tuple[Superpoints, Level]] = {}
 
     def get(self, scan: Scan, partitions: list[Superpoints]) -> tuple[PointGraph, list[Level]]:
+        with self._lock:
+            return self._get(scan, partitions)
+
+    def _get(self, scan: Scan, partitions: list[Superpoints]) -> tuple[PointGraph, list[Level]]:
         if self._scan is not scan:
             self._scan, self._graph, self._levels = scan, point_graph(scan), {}
         out = []
