@@ -67,9 +67,11 @@ def test_label_one_scan_in_chromium(tmp_path):
             page.wait_for_timeout(3000)
             page.screenshot(path=shots / "2_proposed.png")
 
-            # Click one superpoint: project the nearest point at the middle of the view to pixels.
+            # Click one superpoint with the paint tool: project the nearest point at the middle of the view to pixels.
             page.get_by_role("button", name="2 back", exact=True).click()
             wait_until(lambda: view.active_part == 1, 10, "active part back")
+            page.get_by_role("button", name="paint", exact=True).click()
+            wait_until(lambda: view.tool == "paint", 10, "the paint tool")
             cam = view.client.camera
             camera = Camera.from_wxyz(cam.position, cam.wxyz, cam.fov, cam.aspect)
             xyz = view.info.scan.xyz
