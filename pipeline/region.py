@@ -32,7 +32,7 @@ import maxflow
 import numpy as np
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
-from scipy.sparse.linalg import spsolve
+from scipy.sparse.linalg import cg, spsolve
 
 from pipeline.scan import Scan
 from pipeline.superpoints import Superpoints, knn_edges
@@ -48,6 +48,8 @@ PROB = 0.3  # a detector's per-point log-odds lower the size price by this share
 LAMBDAS = np.geomspace(1e-3, 3.0, 28)  # size prices swept, in affinity units per point
 METHOD = "cut"  # "cut" or "walk"
 STAY = 0.02  # point-level refinement: tie of each band point to its atom-level side, per unit degree
+CG_STEPS = 60  # conjugate-gradient steps of the point-level walker (warm-started at the atom cut)
+RINGS = 6  # point-level refinement reaches this many kNN hops from the atom-level border
 CREASE = 0.05  # point edges below this affinity split a superpoint into atoms
 MIN_ATOM = 5  # smaller pieces of a superpoint are specks, not atoms
 
@@ -59,6 +61,7 @@ class PointGraph:
     edges: np.ndarray  # (E, 2) int64, u < v
     affinity: np.ndarray  # (E,) float64
     degree: np.ndarray  # (N,) float64, summed affinity of each point's edges
+    weights: sparse.csr_matrix  # (N, N) symmetric affinities: row slices keep a click's work local
 
     @property
     def n(self) -> int:
@@ -76,6 +79,7 @@ class Level:
     capacity: np.ndarray  # (P,) float64 summed affinity of the point edges between them
     size: np.ndarray  # (S,) float64 points
     volume: np.ndarray  # (S,) float64 summed point degree
+    cut_edges: np.ndarray  # (B, 2) int64 point edges between two atoms: where a border can start
 
     @property
     def count(self) -> int:
@@ -98,7 +102,9 @@ def point_graph(scan: Scan, k: int = 10) -> PointGraph:
     gap = GAP * np.maximum(d / max(float(np.median(d)), 1e-12) - 1.0, 0.0)
     affinity = np.exp(-(bend + color + gap))
     degree = np.bincount(u, affinity, scan.n) + np.bincount(v, affinity, scan.n)
-    return PointGraph(edges, affinity, degree)
+    n_ = scan.n
+    weights = sparse.coo_matrix((np.r_[affinity, affinity], (np.r_[u, v], np.r_[v, u])), shape=(n_, n_)).tocsr()
+    return PointGraph(edges, affinity, degree, weights)
 
 
 def atoms(graph: PointGraph, labels: np.ndarray, min_size: int = MIN_ATOM) -> np.ndarray:
@@ -132,7 +138,7 @@ def level(graph: PointGraph, superpoints: Superpoints) -> Level:
     pairs = np.stack([keys // s, keys % s], axis=1)
     size = np.bincount(labels, minlength=s).astype(np.float64)
     volume = np.bincount(labels, graph.degree, s)
-    return Level(superpoints, labels, pairs, capacity, size, volume)
+    return Level(superpoints, labels, pairs, capacity, size, volume, graph.edges[cross])
 
 
 def region(
@@ -184,7 +190,7 @@ def region(
 def negative_region(graph: PointGraph, levels: list[Level], negative: np.ndarray, positive: np.ndarray) -> np.ndarray:
     """(N,) bool: what a Ctrl-click takes away: the region its seed would select on its own (the
     instance's positive seeds kept out), so one click removes a whole wrongly included piece."""
-    return region(graph, levels, np.asarray(negative, np.int64), np.asarray(positive, np.int64))[0]
+    return region(graph, levels, np.asarray(negative, np.int64), np.asarray(positive, np.int64), refine=False)[0]
 
 
 def _unaries(lv: Level, lab, s, base, other, logodds, removed=None) -> tuple[np.ndarray, np.ndarray]:
@@ -291,38 +297,63 @@ def refine_points(graph: PointGraph, lv: Level, inside: np.ndarray, mask: np.nda
     if not band_sp.any():
         return mask
     band = band_sp[lab]
-    idx = np.flatnonzero(band)
+    idx = _near_border(graph, lv, inside, band)
+    conflict = _conflict(lab, positive, negative)
+    if conflict.any():
+        idx = np.union1d(idx, np.flatnonzero(conflict))
+    if not len(idx):
+        return mask
+    w = graph.weights
+    rows = w[idx]  # the domain's edges, to anywhere
+    sub = rows[:, idx]  # ... and among the domain
+    here = mask[idx].astype(np.float64)
+    to_in = rows @ mask.astype(np.float64) - sub @ here  # pull of the neighbours outside the domain
+    to_out = np.asarray(rows.sum(axis=1)).ravel() - np.asarray(sub.sum(axis=1)).ravel() - to_in
+    to_in += STAY * graph.degree[idx] * here  # a weak tie to the atom-level side: a domain that
+    to_out += STAY * graph.degree[idx] * (1 - here)  # covers everything still has both sides
     local = np.full(graph.n, -1, np.int64)
     local[idx] = np.arange(len(idx))
-    e, aff = graph.edges, graph.affinity
-    bu, bv = band[e[:, 0]], band[e[:, 1]]
-    inner = bu & bv
-    m = len(idx)
-    u, v, w = local[e[inner, 0]], local[e[inner, 1]], aff[inner]
-    weights = sparse.coo_matrix((np.r_[w, w], (np.r_[u, v], np.r_[v, u])), shape=(m, m)).tocsr()
-    # edges leaving the band: a pull towards the side of the point outside
-    pull_in, pull_out = np.zeros(m), np.zeros(m)
-    for leaving, col in ((bu & ~bv, 0), (bv & ~bu, 1)):
-        p, q = local[e[leaving, col]], e[leaving, 1 - col]
-        np.add.at(pull_in, p, aff[leaving] * mask[q])
-        np.add.at(pull_out, p, aff[leaving] * ~mask[q])
-    here = mask[idx]
-    pull_in += STAY * graph.degree[idx] * here  # a weak tie to the atom-level side: a band that
-    pull_out += STAY * graph.degree[idx] * ~here  # covers everything still has both sides
-    value = np.full(m, np.nan)
-    value[local[positive[band[positive]]]] = 1.0
-    value[local[negative[band[negative]]]] = 0.0
+    value = np.full(len(idx), np.nan)
+    value[local[positive][local[positive] >= 0]] = 1.0
+    value[local[negative][local[negative] >= 0]] = 0.0
     free = np.isnan(value)
-    fixed = ~free
-    deg = np.asarray(weights.sum(axis=1)).ravel() + pull_in + pull_out
-    lap = (sparse.diags(deg + 1e-9) - weights).tocsr()
-    rhs = pull_in[free] + weights[free][:, fixed] @ value[fixed]
-    solved = value.copy()
+    solved = np.where(free, here, value)
     if free.any():
-        solved[free] = spsolve(lap[free][:, free].tocsc(), rhs)
+        fixed = ~free
+        deg = np.asarray(sub.sum(axis=1)).ravel() + to_in + to_out
+        lap = (sparse.diags(deg + 1e-9) - sub).tocsr()[free][:, free]
+        rhs = to_in[free] + sub[free][:, fixed] @ value[fixed]
+        diag = lap.diagonal()
+        x, _ = cg(lap, rhs, x0=here[free], rtol=1e-4, maxiter=CG_STEPS, M=sparse.diags(1.0 / diag))
+        solved[free] = x
     out = mask.copy()
     out[idx] = solved > 0.5
     return out
+
+
+def _near_border(graph: PointGraph, lv: Level, inside: np.ndarray, band: np.ndarray, rings: int = RINGS) -> np.ndarray:
+    """Indices of the band's points within `rings` kNN hops of the atom-level border: the walker's
+    domain (a whole band of atoms is tens of thousands of points on a large scan)."""
+    e = lv.cut_edges
+    lab = lv.labels
+    cross = e[inside[lab[e[:, 0]]] != inside[lab[e[:, 1]]]]
+    near = np.zeros(graph.n, bool)
+    near[cross.ravel()] = True
+    frontier = np.flatnonzero(near)
+    for _ in range(rings):
+        if not len(frontier):
+            break
+        nb = graph.weights[frontier].indices
+        nb = nb[band[nb] & ~near[nb]]
+        near[nb] = True
+        frontier = np.unique(nb)
+    return np.flatnonzero(near & band)
+
+
+def _conflict(lab: np.ndarray, positive: np.ndarray, negative: np.ndarray) -> np.ndarray:
+    """(N,) bool: points of atoms holding seeds of both signs (always cut, whole)."""
+    both = np.intersect1d(lab[positive], lab[negative]) if len(negative) and len(positive) else np.zeros(0, np.int64)
+    return np.isin(lab, both)
 
 
 def part_logodds(probabilities: np.ndarray, part: int, eps: float = 1e-3) -> np.ndarray:

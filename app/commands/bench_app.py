@@ -21,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--points", type=int, default=300_000)
     parser.add_argument("--clicks", type=int, default=30, help="clicks to time (median reported; at least 20)")
     parser.add_argument("--loads", type=int, default=5, help="cold loads to time (median reported)")
-    parser.add_argument("--json", dest="json_path", default=None, help="write {points, click_to_recolor_ms, load_ms}")
+    parser.add_argument("--json", dest="json_path", default=None, help="write {points, click_to_recolor_ms, load_ms, region_click_ms}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -54,6 +54,8 @@ def run(args: argparse.Namespace) -> int:
             view = next(iter(studio.views.values()))
             client.set_value("Color by", "instance")  # every edit then changes colors (a new instance id)
             client.wait(lambda: view.mode == "instance", 30, "instance colors")
+            client.set_value("Tool", "paint")  # click_to_recolor_ms: the plain one-superpoint click
+            client.wait(lambda: view.tool == "paint", 30, "the paint tool")
 
             rng = np.random.default_rng(0)
             rays = []
@@ -71,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
                     client.wait(lambda: client.messages > seen, 30, "the recolor")
                     round_trips.append(1000 * (time.perf_counter() - t))
             timed = [ms for ms, changed in zip(studio.click_ms, studio.click_changed) if changed]
+            region_ms = _region_clicks(client, studio, view, rays)
 
             load_ms, load_rt = [], []
             for _ in range(args.loads):
@@ -93,15 +96,40 @@ def run(args: argparse.Namespace) -> int:
         "points": int(scan.n),
         "click_to_recolor_ms": round(statistics.median(timed), 2),
         "load_ms": round(statistics.median(load_ms), 1),
+        "region_click_ms": round(statistics.median(region_ms), 2),
+        "region_click_cpu_ms": round(statistics.median(studio.region_cpu_ms), 2),
     }
     print(f"points                      {scan.n:,}")
     print(f"click -> recolor queued     median {result['click_to_recolor_ms']:.1f} ms over {len(timed)} clicks (target <= 30)")
     print(f"click round trip (client)   median {statistics.median(round_trips):.1f} ms")
+    print(f"region click -> recolor     median {result['region_click_ms']:.1f} ms ({result['region_click_cpu_ms']:.1f} ms CPU)"
+          f" over {len(region_ms)} region clicks (target <= 50)")
     print(f"load -> scan queued         median {result['load_ms']:.0f} ms over {len(load_ms)} cold loads (target <= 1000)")
     print(f"load round trip (client)    median {statistics.median(load_rt):.0f} ms")
     if args.json_path:
         Path(args.json_path).write_text(json.dumps(result, indent=1) + "\n")
     return 0
+
+
+def _region_clicks(client, studio, view, rays) -> list[float]:
+    """Region clicks (the default tool), once the session's region levels are ready: a click on a
+    new instance, then a Ctrl-click on it, in turn; handler time of the clicks that changed labels."""
+    client.set_value("Tool", "region")
+    client.wait(lambda: view.tool == "region", 30, "the region tool")
+    t0 = time.perf_counter()
+    client.wait(lambda: bool(view.session.levels), 600, "the region levels")
+    print(f"region levels ready {time.perf_counter() - t0:.1f} s after the clicks above (background, once per scan)")
+    view.session.region_click(0, 0)  # the first click builds the level graphs if the warm-up has not
+    view.session.undo()
+    start = len(studio.click_ms)
+    for k, (origin, direction) in enumerate(rays):
+        if k % 2 == 0:
+            client.click_button("New instance")
+            client.wait(lambda: view.active_instance is None, 30, "a new instance")
+        before = len(studio.click_ms)
+        client.click_scene(origin, direction, modifier="cmd/ctrl" if k % 2 else None)
+        client.wait(lambda: len(studio.click_ms) > before, 300, "the region click")
+    return [ms for ms, changed in zip(studio.click_ms[start:], studio.click_changed[start:]) if changed]
 
 
 def _timed_studio():
@@ -114,6 +142,7 @@ def _timed_studio():
             super().__init__(*a, **kw)
             self.click_ms: list[float] = []
             self.click_changed: list[bool] = []
+            self.region_cpu_ms: list[float] = []
             self.load_ms: list[float] = []
             self._load_t0 = time.perf_counter()
             load = self.controller.load  # the panels call the controller's load: time it there
@@ -133,9 +162,11 @@ def _timed_studio():
         def _time_click(self, handler, event) -> None:
             view = self._view_of(event)
             version = view.session.version if view and view.session else -1
-            t = time.perf_counter()
+            t, cpu = time.perf_counter(), time.process_time()
             handler(event)
             self.click_ms.append(1000 * (time.perf_counter() - t))
+            if view is not None and view.tool == "region":
+                self.region_cpu_ms.append(1000 * (time.process_time() - cpu))
             self.click_changed.append(bool(view and view.session and view.session.version != version))
 
         def _frame_camera(self, view) -> None:  # the scan has been queued when load frames the camera
