@@ -19,8 +19,11 @@ Below superpoint level: the superpoints on both sides of the chosen cut form a b
 cut inside it (its outer points tied to their side, seeds tied to theirs) moves the border inside
 superpoints, so a superpoint the cut runs through is split along the weakest surface.
 
-Graph cut (PyMaxflow) or a random walker (scipy sparse solve) give the superpoint region; see
-METHOD for which is the default and why.
+Graph cut (PyMaxflow) or a random walker (scipy sparse solve) give the superpoint region. The cut
+is the default (METHOD), by measurement: one click at the deepest point of each ground-truth
+instance of the first 5 StorageFurniture shapes of ../shared/data/fused (from nothing, one level
+at reg 0.05): mean IoU 0.51 with the cut, 0.39 with the walker; median 11 vs 61 ms CPU a click.
+At the point level the walker is used (no pull towards short borders there).
 """
 
 from __future__ import annotations
