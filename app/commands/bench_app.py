@@ -28,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clicks", type=int, default=30, help="clicks to time (median reported; at least 20)")
     parser.add_argument("--loads", type=int, default=5, help="cold loads to time (median reported)")
     parser.add_argument("--json", dest="json_path", default=None,
-                        help="write {points, drawn, click_to_recolor_ms, click_cpu_ms, load_ms, load_cpu_ms, first_load_ms, superpoints_s, prepare_s, peak_rss_mb}")
+                        help="write {points, drawn, click_to_recolor_ms, click_cpu_ms, region_click_ms, region_click_cpu_ms, load_ms, load_cpu_ms, first_load_ms, superpoints_s, prepare_s, peak_rss_mb}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -37,6 +37,8 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     import numpy as np
+
+    from pipeline.atomic import atomic_write_bytes
 
     from app.viser_client import ViserClient
 
@@ -66,6 +68,8 @@ def run(args: argparse.Namespace) -> int:
                   f"{superpoints_s:.1f} s, views too {prepare_s:.1f} s after connecting (in the background)")
             client.set_value("Color by", "instance")  # every edit then changes colors (a new instance id)
             client.wait(lambda: view.mode == "instance", 30, "instance colors")
+            client.set_value("Tool", "paint")  # click_to_recolor_ms: the plain one-superpoint click
+            client.wait(lambda: view.tool == "paint", 30, "the paint tool")
 
             rng = np.random.default_rng(0)
             rays = []
@@ -84,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
                     round_trips.append(1000 * (time.perf_counter() - t))
             timed = [ms for ms, changed in zip(studio.click_ms, studio.click_changed) if changed]
             timed_cpu = [ms for ms, changed in zip(studio.click_cpu_ms, studio.click_changed) if changed]
+            region_ms = _region_clicks(client, studio, view, rays)
 
             load_ms, load_rt, load_cpu = [], [], []
             for _ in range(args.loads):
@@ -116,18 +121,22 @@ def run(args: argparse.Namespace) -> int:
         "superpoints_s": round(superpoints_s, 2),
         "prepare_s": round(prepare_s, 2),
         "peak_rss_mb": round(peak_mb),
+        "region_click_ms": round(statistics.median(region_ms), 2),
+        "region_click_cpu_ms": round(statistics.median(studio.region_cpu_ms), 2),
     }
     load_target = 2000 if scan.n >= 1_000_000 else 1000
     print(f"points                      {scan.n:,} ({view.draw.m:,} drawn)")
     print(f"click -> recolor queued     median {result['click_to_recolor_ms']:.1f} ms over {len(timed)} clicks, "
           f"{result['click_cpu_ms']:.1f} ms cpu of the handler's thread (target <= 30)")
     print(f"click round trip (client)   median {statistics.median(round_trips):.1f} ms")
+    print(f"region click -> recolor     median {result['region_click_ms']:.1f} ms ({result['region_click_cpu_ms']:.1f} ms CPU)"
+          f" over {len(region_ms)} region clicks (target <= 50)")
     print(f"load -> scan queued         median {result['load_ms']:.0f} ms over {len(load_ms)} cold loads, "
           f"{result['load_cpu_ms']:.0f} ms cpu (target <= {load_target})")
     print(f"load round trip (client)    median {statistics.median(load_rt):.0f} ms")
     print(f"peak memory                 {peak_mb:.0f} MB (target <= 3000 at 2M points)")
     if args.json_path:
-        Path(args.json_path).write_text(json.dumps(result, indent=1) + "\n")
+        atomic_write_bytes(args.json_path, (json.dumps(result, indent=1) + "\n").encode())
     return 0
 
 
@@ -143,6 +152,27 @@ atomic_write_bytes(path.with_suffix(".json"), json.dumps({"category": "Chair", "
 """
 
 
+def _region_clicks(client, studio, view, rays) -> list[float]:
+    """Region clicks (the default tool), once the session's region levels are ready: a click on a
+    new instance, then a Ctrl-click on it, in turn; handler time of the clicks that changed labels."""
+    client.set_value("Tool", "region")
+    client.wait(lambda: view.tool == "region", 30, "the region tool")
+    t0 = time.perf_counter()
+    client.wait(lambda: bool(view.session.levels), 600, "the region levels")
+    print(f"region levels ready {time.perf_counter() - t0:.1f} s after the clicks above (background, once per scan)")
+    view.session.region_click(0, 0)  # the first click builds the level graphs if the warm-up has not
+    view.session.undo()
+    start = len(studio.click_ms)
+    for k, (origin, direction) in enumerate(rays):
+        if k % 2 == 0:
+            client.click_button("New instance")
+            client.wait(lambda: view.active_instance is None, 30, "a new instance")
+        before = len(studio.click_ms)
+        client.click_scene(origin, direction, modifier="cmd/ctrl" if k % 2 else None)
+        client.wait(lambda: len(studio.click_ms) > before, 300, "the region click")
+    return [ms for ms, changed in zip(studio.click_ms[start:], studio.click_changed[start:]) if changed]
+
+
 def _timed_studio():
     from app.server import Studio
 
@@ -154,6 +184,7 @@ def _timed_studio():
             self.click_ms: list[float] = []
             self.click_changed: list[bool] = []
             self.click_cpu_ms: list[float] = []
+            self.region_cpu_ms: list[float] = []
             self.load_ms: list[float] = []
             self.load_cpu_ms: list[float] = []
             self._load_t0 = self._load_cpu0 = time.perf_counter()
@@ -178,6 +209,8 @@ def _timed_studio():
             handler(event)
             self.click_ms.append(1000 * (time.perf_counter() - t))
             self.click_cpu_ms.append(1000 * (time.thread_time() - cpu))
+            if view is not None and view.tool == "region":
+                self.region_cpu_ms.append(self.click_cpu_ms[-1])
             self.click_changed.append(bool(view and view.session and view.session.version != version))
 
         def _frame_camera(self, view) -> None:  # the scan has been queued when load frames the camera

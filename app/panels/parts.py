@@ -113,7 +113,10 @@ def build(controller, view) -> None:
                 f'<span style="width:11px;height:11px;border-radius:2px;background:{color};display:inline-block;'
                 f'vertical-align:-1px;margin-right:3px"></span>{escape(name)}&nbsp;<span style="color:#777">{counts.get(i, 0)}</span></span>'
             )
-        nxt = "new instance" if view.active_instance is None else f"instance {view.active_instance}"
+        nxt = "new instance"
+        if view.session is not None:  # the id the next click really gets, also after an undo
+            number = view.session.next_instance(view.active_instance)
+            nxt = f"instance {number}" if number == view.active_instance else f"new instance {number}"
         rows = [f"<div style='font-size:12px;line-height:1.6'>Instances: {''.join(rows)}</div>"]
         rows.append(f"<div style='font-size:12px;color:#555;margin-top:2px'>Tool: {view.tool}; next click: {nxt}</div>")
         g["legend"].content = "".join(rows)

@@ -1,0 +1,416 @@
+"""Region clicks: the whole part instance under a click, solved on the superpoint graph.
+
+A click is a seed. The region is a minimum cut of the superpoint adjacency graph whose edge
+capacities are summed point-level boundary affinities (normal change, concave creases weighted
+more than convex ones, color contrast, gaps), so cutting along a crease or a gap is cheap and
+cutting through a flat, uniform surface is dear. Positive clicks are tied to the region, negative
+ones (Ctrl-clicks) to the outside; points of other instances cost more to take, points the
+instance held before its first click (a proposal) cost less, and where a detector gives per-point
+part probabilities their log-odds are added.
+
+Which region? Without a detector nothing says how big a part is, so a size price `lam` per point
+is swept over a geometric grid: the cut of each `lam` is the best region of that price, and the
+regions are nested. The answer is the region that stays optimal over the widest range of prices
+(the most stable one, as in MSER), not the seed alone (optimal for every large price) nor the
+whole object (every small one). This needs no scale constant: a cabinet door and its handle are
+both stable, and the handle's own seed picks it.
+
+Below superpoint level: the superpoints on both sides of the chosen cut form a band; a point-level
+cut inside it (its outer points tied to their side, seeds tied to theirs) moves the border inside
+superpoints, so a superpoint the cut runs through is split along the weakest surface.
+
+Graph cut (PyMaxflow) or a random walker (scipy sparse solve) give the superpoint region. The cut
+is the default (METHOD), by measurement: one click at the deepest point of each ground-truth
+instance of the first 5 StorageFurniture shapes of ../shared/data/fused (from nothing, one level
+at reg 0.05): mean IoU 0.51 with the cut, 0.39 with the walker; median 11 vs 61 ms CPU a click.
+At the point level the walker is used (no pull towards short borders there).
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+import maxflow
+import numpy as np
+from scipy import sparse
+from scipy.sparse.csgraph import connected_components
+from scipy.sparse.linalg import cg, spsolve
+
+from pipeline.scan import Scan
+from pipeline.superpoints import Superpoints, knn_edges
+
+CONCAVE = 10.0  # a concave crease (parts meet there) weighs this much more than a convex bend
+BEND = 1.0  # affinity falls as exp(-BEND * (1 - cos angle)) across a convex bend
+COLOR = 8.0  # ... and as exp(-COLOR * |rgb difference| / 255 / sqrt 3)
+GAP = 2.0  # ... and as exp(-GAP * (d / median d - 1)) beyond the typical point spacing
+OTHER = 4.0  # extra size price (in units of lam) of points held by another instance
+REMOVED = 50.0  # ... and of points in the region of one of the instance's negative clicks
+BASE = 2.0  # size refund (in units of lam) of points the instance held before its clicks
+PROB = 0.3  # a detector's per-point log-odds lower the size price by this share each
+LAMBDAS = np.geomspace(1e-3, 3.0, 28)  # size prices swept, in affinity units per point
+METHOD = "cut"  # "cut" or "walk"
+STAY = 0.02  # point-level refinement: tie of each band point to its atom-level side, per unit degree
+CG_STEPS = 60  # conjugate-gradient steps of the point-level walker (warm-started at the atom cut)
+RINGS = 6  # point-level refinement reaches this many kNN hops from the atom-level border
+CREASE = 0.05  # point edges below this affinity split a superpoint into atoms
+MIN_ATOM = 5  # smaller pieces of a superpoint are specks, not atoms
+
+
+@dataclass(frozen=True, eq=False)
+class PointGraph:
+    """The scan's kNN graph with a boundary affinity in (0, 1] per edge (1 = same smooth surface)."""
+
+    edges: np.ndarray  # (E, 2) int64, u < v
+    affinity: np.ndarray  # (E,) float64
+    degree: np.ndarray  # (N,) float64, summed affinity of each point's edges
+    weights: sparse.csr_matrix  # (N, N) symmetric affinities: row slices keep a click's work local
+
+    @property
+    def n(self) -> int:
+        return len(self.degree)
+
+
+@dataclass(frozen=True, eq=False)
+class Level:
+    """One granularity: superpoints split along the creases inside them ("atoms"), with the
+    summed point affinities between adjacent atoms."""
+
+    superpoints: Superpoints
+    labels: np.ndarray  # (N,) int64 atom per point: a superpoint, or a piece of one between creases
+    pairs: np.ndarray  # (P, 2) int64 adjacent atoms
+    capacity: np.ndarray  # (P,) float64 summed affinity of the point edges between them
+    size: np.ndarray  # (S,) float64 points
+    volume: np.ndarray  # (S,) float64 summed point degree
+    cut_edges: np.ndarray  # (B, 2) int64 point edges between two atoms: where a border can start
+
+    @property
+    def count(self) -> int:
+        return len(self.size)
+
+
+def point_graph(scan: Scan, k: int = 10) -> PointGraph:
+    """kNN edges and their affinities; computed once per scan."""
+    edges = knn_edges(scan.xyz, k)
+    u, v = edges[:, 0], edges[:, 1]
+    x, n = scan.xyz.astype(np.float64), scan.normal.astype(np.float64)
+    delta = x[v] - x[u]
+    d = np.linalg.norm(delta, axis=1)
+    cos = np.clip(np.einsum("ij,ij->i", n[u], n[v]), -1.0, 1.0)
+    # concave: one point lies above the other's tangent plane (outward normals); robust at corners,
+    # where the kNN edge runs diagonally and the normals' convergence test says convex
+    concave = np.maximum(np.einsum("ij,ij->i", delta, n[u]), -np.einsum("ij,ij->i", delta, n[v])) > 0
+    bend = BEND * (1.0 - cos) * np.where(concave, CONCAVE, 1.0)
+    color = COLOR * np.linalg.norm(scan.rgb[u].astype(np.float64) - scan.rgb[v], axis=1) / (255.0 * np.sqrt(3.0))
+    gap = GAP * np.maximum(d / max(float(np.median(d)), 1e-12) - 1.0, 0.0)
+    affinity = np.exp(-(bend + color + gap))
+    degree = np.bincount(u, affinity, scan.n) + np.bincount(v, affinity, scan.n)
+    n_ = scan.n
+    weights = sparse.coo_matrix((np.r_[affinity, affinity], (np.r_[u, v], np.r_[v, u])), shape=(n_, n_)).tocsr()
+    return PointGraph(edges, affinity, degree, weights)
+
+
+def atoms(graph: PointGraph, labels: np.ndarray, min_size: int = MIN_ATOM) -> np.ndarray:
+    """(N,) pieces of each superpoint between its inner creases: the connected components of its
+    points over edges with affinity >= CREASE; pieces under `min_size` points rejoin their
+    superpoint's largest piece. So a cut can run through a superpoint that straddles a crease."""
+    e = graph.edges
+    keep = (labels[e[:, 0]] == labels[e[:, 1]]) & (graph.affinity >= CREASE)
+    n = graph.n
+    adj = sparse.coo_matrix((np.ones(int(keep.sum())), (e[keep, 0], e[keep, 1])), shape=(n, n))
+    comp = connected_components(adj, directed=False)[1].astype(np.int64)
+    size = np.bincount(comp)
+    # per superpoint, its largest piece takes the specks
+    order = np.lexsort((-size[comp], labels))
+    first = np.r_[True, labels[order][1:] != labels[order][:-1]]
+    biggest = np.zeros(int(labels.max()) + 1, np.int64)
+    biggest[labels[order][first]] = comp[order][first]
+    comp = np.where(size[comp] < min_size, biggest[labels], comp)
+    return np.unique(comp, return_inverse=True)[1].ravel().astype(np.int64)
+
+
+def level(graph: PointGraph, superpoints: Superpoints) -> Level:
+    """Aggregate the point graph onto one superpoint partition, split along inner creases."""
+    labels = atoms(graph, superpoints.labels.astype(np.int64))
+    s = int(labels.max()) + 1 if labels.size else 0
+    a, b = labels[graph.edges[:, 0]], labels[graph.edges[:, 1]]
+    cross = a != b
+    key = np.minimum(a[cross], b[cross]) * s + np.maximum(a[cross], b[cross])
+    keys, inverse = np.unique(key, return_inverse=True)
+    capacity = np.bincount(inverse.ravel(), graph.affinity[cross], len(keys))
+    pairs = np.stack([keys // s, keys % s], axis=1)
+    size = np.bincount(labels, minlength=s).astype(np.float64)
+    volume = np.bincount(labels, graph.degree, s)
+    return Level(superpoints, labels, pairs, capacity, size, volume, graph.edges[cross])
+
+
+def region(
+    graph: PointGraph,
+    levels: list[Level],
+    positive: np.ndarray,
+    negative: np.ndarray = np.zeros(0, np.int64),
+    base: np.ndarray | None = None,
+    other: np.ndarray | None = None,
+    logodds: np.ndarray | None = None,
+    price: float | None = None,
+    removed: np.ndarray | None = None,
+    grow_only: bool = False,
+    method: str = METHOD,
+    refine: bool = True,
+) -> tuple[np.ndarray, float]:
+    """(mask (N,) bool, size price): the region of the instance seeded by `positive` point indices.
+
+    `negative` point indices stay out; `base` (N,) bool points the instance held before its clicks,
+    `other` (N,) bool points of other instances, `logodds` (N,) a detector's log(p / (1 - p)) for
+    the instance's part. `price`: the size price of the instance's first click, which its later
+    clicks keep, so a positive seed only adds and a negative one only removes (nested min cuts);
+    None sweeps for the most stable region; with `grow_only` (a positive click) the sweep runs over
+    prices up to `price`, so the region only grows, to the most stable larger one. `removed` (N,) bool: the regions of the negative
+    clicks (`negative_region`), kept out unless a positive seed says otherwise. `levels` are tried
+    coarse to fine: the first where no atom holds seeds of both signs is used."""
+    positive = np.asarray(positive, np.int64)
+    negative = np.asarray(negative, np.int64)
+    if not len(positive) and (base is None or not base.any()):
+        return np.zeros(graph.n, bool), 0.0 if price is None else price
+    chosen = _fitting_level(levels, positive, negative, other, removed)
+    lab = chosen.labels
+    grow, keep = _unaries(chosen, lab, chosen.count, base, other, logodds, removed)
+    pos_sp, neg_sp = np.unique(lab[positive]), np.unique(lab[negative])
+    neg_sp = np.setdiff1d(neg_sp, pos_sp)
+    solve = _cut_solve if method == "cut" else _walk_solve
+    if price is None:
+        inside, price = _most_stable(chosen, pos_sp, neg_sp, grow, keep, solve, LAMBDAS)
+    elif grow_only:
+        inside, price = _most_stable(chosen, pos_sp, neg_sp, grow, keep, solve, np.r_[LAMBDAS[LAMBDAS < price], price])
+    else:
+        inside = solve(chosen, pos_sp, neg_sp, price * grow - keep)
+    mask = inside[lab]
+    if refine:
+        mask = refine_points(graph, chosen, inside, mask, positive, negative)
+    return mask, float(price)
+
+
+def negative_region(graph: PointGraph, levels: list[Level], negative: np.ndarray, positive: np.ndarray) -> np.ndarray:
+    """(N,) bool: what a Ctrl-click takes away: the region its seed would select on its own (the
+    instance's positive seeds kept out), so one click removes a whole wrongly included piece."""
+    return region(graph, levels, np.asarray(negative, np.int64), np.asarray(positive, np.int64), refine=False)[0]
+
+
+def _unaries(lv: Level, lab, s, base, other, logodds, removed=None) -> tuple[np.ndarray, np.ndarray]:
+    """Per atom: the size price factor (times lam) and a lam-free log-odds term (in > 0)."""
+    grow = lv.size.copy()
+    if other is not None:
+        grow += OTHER * np.bincount(lab, other.astype(np.float64), s)
+    if removed is not None:
+        grow += REMOVED * np.bincount(lab, removed.astype(np.float64), s)
+    if base is not None:
+        grow -= BASE * np.bincount(lab, base.astype(np.float64), s)
+    if logodds is not None:  # the detector's belief scales the size price: cheap where it sees the part
+        grow -= PROB * np.bincount(lab, np.asarray(logodds, np.float64), s)
+    return grow, np.zeros(s)
+
+
+def _fitting_level(levels: list[Level], positive, negative, other, removed) -> Level:
+    """The coarsest level whose atoms fit the seeds: no atom holds seeds of both signs, and no
+    positive seed sits in an atom mostly held by another instance or removed by a Ctrl-click
+    (such an atom straddles the border the click is about)."""
+    taken = None if other is None else other.astype(np.float64)
+    if removed is not None:
+        taken = removed.astype(np.float64) if taken is None else np.maximum(taken, removed)
+    for lv in levels:
+        if np.intersect1d(lv.labels[positive], lv.labels[negative]).size:
+            continue
+        if taken is not None and len(positive):
+            atoms_ = np.unique(lv.labels[positive])
+            share = np.bincount(lv.labels, taken, lv.count)[atoms_] / lv.size[atoms_]
+            if (share > 0.5).any():
+                continue
+        return lv
+    return levels[-1]
+
+
+def _most_stable(lv: Level, pos_sp, neg_sp, grow, keep, solve, prices) -> tuple[np.ndarray, float]:
+    """The region optimal over the most grid prices, neither the seeds alone nor everything free,
+    and the middle price of its run."""
+    found: dict[bytes, list] = {}
+    for lam in prices:
+        inside = solve(lv, pos_sp, neg_sp, lam * grow - keep)
+        found.setdefault(np.packbits(inside).tobytes(), [inside, []])[1].append(lam)
+    seeds_only = np.zeros(lv.count, bool)
+    seeds_only[pos_sp] = True
+    everything = np.ones(lv.count, bool)
+    everything[neg_sp] = False
+    ranked = sorted(found.values(), key=lambda item: -len(item[1]))
+    pick = next((r for r in ranked if not (np.array_equal(r[0], seeds_only) or np.array_equal(r[0], everything))), None)
+    if pick is None:  # nothing between: the smaller of the two
+        pick = min(ranked, key=lambda r: r[0].sum())
+    return pick[0], float(np.sqrt(min(pick[1]) * max(pick[1])))
+
+
+def _cut_solve(lv: Level, pos_sp, neg_sp, price: np.ndarray) -> np.ndarray:
+    """Min cut: pay `price` per superpoint taken (negative price: paid when left out) + the cut."""
+    s = lv.count
+    g = maxflow.Graph[float](s, len(lv.pairs))
+    nodes = g.add_nodes(s)
+    g.add_edges(nodes[lv.pairs[:, 0]], nodes[lv.pairs[:, 1]], lv.capacity, lv.capacity)
+    source = np.maximum(-price, 0.0)  # paid when left out
+    sink = np.maximum(price, 0.0)  # paid when taken
+    big = float(lv.capacity.sum() + np.abs(price).sum() + 1.0)
+    source[pos_sp], sink[pos_sp] = big, 0.0
+    source[neg_sp], sink[neg_sp] = 0.0, big
+    g.add_grid_tedges(nodes, source, sink)
+    g.maxflow()
+    return g.get_grid_segments(nodes) == 0  # 0 = source side
+
+
+def _walk_solve(lv: Level, pos_sp, neg_sp, price: np.ndarray) -> np.ndarray:
+    """Random walker with a ground: a walk from each superpoint is absorbed by the seeds, or by
+    the outside with rate `price` (or by the inside with rate -price); inside = reaches it first."""
+    s = lv.count
+    w = sparse.coo_matrix((np.r_[lv.capacity, lv.capacity], (np.r_[lv.pairs[:, 0], lv.pairs[:, 1]], np.r_[lv.pairs[:, 1], lv.pairs[:, 0]])), shape=(s, s)).tocsr()
+    out_rate, in_rate = np.maximum(price, 0.0), np.maximum(-price, 0.0)
+    fixed = np.zeros(s, bool)
+    fixed[pos_sp] = fixed[neg_sp] = True
+    value = np.zeros(s)
+    value[pos_sp] = 1.0
+    free = np.flatnonzero(~fixed)
+    if not len(free):
+        return value > 0.5
+    deg = np.asarray(w.sum(axis=1)).ravel()
+    lap = sparse.diags(deg + out_rate + in_rate) - w
+    a = lap[free][:, free].tocsc()
+    rhs = w[free][:, np.flatnonzero(fixed)] @ value[fixed] + in_rate[free]
+    value[free] = spsolve(a, rhs)
+    return value > 0.5
+
+
+def refine_points(graph: PointGraph, lv: Level, inside: np.ndarray, mask: np.ndarray, positive, negative) -> np.ndarray:
+    """Move the border inside atoms: a point-level random walker over the atoms on both sides of
+    the atom-level cut and those holding seeds of both signs. Band points next to the rest keep
+    their side (the walk's boundary values), seeds are fixed, and each point takes the side a walk
+    from it reaches first, so a border settles on the weakest surface between, with no pull
+    towards short borders (a min cut's bias, which cut single points off around a seed)."""
+    pairs = lv.pairs
+    lab = lv.labels
+    border = inside[pairs[:, 0]] != inside[pairs[:, 1]]
+    band_sp = np.zeros(lv.count, bool)
+    band_sp[pairs[border].ravel()] = True
+    if len(negative):
+        band_sp[np.intersect1d(lab[positive], lab[negative])] = True
+    if not band_sp.any():
+        return mask
+    band = band_sp[lab]
+    idx = _near_border(graph, lv, inside, band)
+    conflict = _conflict(lab, positive, negative)
+    if conflict.any():
+        idx = np.union1d(idx, np.flatnonzero(conflict))
+    if not len(idx):
+        return mask
+    w = graph.weights
+    rows = w[idx]  # the domain's edges, to anywhere
+    sub = rows[:, idx]  # ... and among the domain
+    here = mask[idx].astype(np.float64)
+    to_in = rows @ mask.astype(np.float64) - sub @ here  # pull of the neighbours outside the domain
+    to_out = np.asarray(rows.sum(axis=1)).ravel() - np.asarray(sub.sum(axis=1)).ravel() - to_in
+    to_in += STAY * graph.degree[idx] * here  # a weak tie to the atom-level side: a domain that
+    to_out += STAY * graph.degree[idx] * (1 - here)  # covers everything still has both sides
+    local = np.full(graph.n, -1, np.int64)
+    local[idx] = np.arange(len(idx))
+    value = np.full(len(idx), np.nan)
+    value[local[positive][local[positive] >= 0]] = 1.0
+    value[local[negative][local[negative] >= 0]] = 0.0
+    free = np.isnan(value)
+    solved = np.where(free, here, value)
+    if free.any():
+        fixed = ~free
+        deg = np.asarray(sub.sum(axis=1)).ravel() + to_in + to_out
+        lap = (sparse.diags(deg + 1e-9) - sub).tocsr()[free][:, free]
+        rhs = to_in[free] + sub[free][:, fixed] @ value[fixed]
+        diag = lap.diagonal()
+        x, _ = cg(lap, rhs, x0=here[free], rtol=1e-4, maxiter=CG_STEPS, M=sparse.diags(1.0 / diag))
+        solved[free] = x
+    out = mask.copy()
+    out[idx] = solved > 0.5
+    return out
+
+
+def _near_border(graph: PointGraph, lv: Level, inside: np.ndarray, band: np.ndarray, rings: int = RINGS) -> np.ndarray:
+    """Indices of the band's points within `rings` kNN hops of the atom-level border: the walker's
+    domain (a whole band of atoms is tens of thousands of points on a large scan)."""
+    e = lv.cut_edges
+    lab = lv.labels
+    cross = e[inside[lab[e[:, 0]]] != inside[lab[e[:, 1]]]]
+    near = np.zeros(graph.n, bool)
+    near[cross.ravel()] = True
+    frontier = np.flatnonzero(near)
+    for _ in range(rings):
+        if not len(frontier):
+            break
+        nb = graph.weights[frontier].indices
+        nb = nb[band[nb] & ~near[nb]]
+        near[nb] = True
+        frontier = np.unique(nb)
+    return np.flatnonzero(near & band)
+
+
+def _conflict(lab: np.ndarray, positive: np.ndarray, negative: np.ndarray) -> np.ndarray:
+    """(N,) bool: points of atoms holding seeds of both signs (always cut, whole)."""
+    both = np.intersect1d(lab[positive], lab[negative]) if len(negative) and len(positive) else np.zeros(0, np.int64)
+    return np.isin(lab, both)
+
+
+def part_logodds(probabilities: np.ndarray, part: int, eps: float = 1e-3) -> np.ndarray:
+    """(N,) log(p / (1 - p)) of `part` from (N, parts) per-point probabilities, clipped."""
+    p = np.clip(probabilities[:, part].astype(np.float64), eps, 1 - eps)
+    return np.log(p / (1 - p))
+
+
+LEVEL_REGS = (0.2, 0.05, 0.015)  # granularities computed per scan for region clicks, coarse to fine
+
+
+def compute_levels(scan: Scan, regs: tuple[float, ...] = LEVEL_REGS, known: dict | None = None) -> list[Superpoints]:
+    """Superpoints at a few granularities, coarse to fine: once per scan, in the background.
+    `known` {reg: Superpoints} are reused (the scene's own cut)."""
+    from pipeline.superpoints import compute_superpoints
+
+    known = known or {}
+    return [known[r] if r in known else compute_superpoints(scan, reg=r) for r in sorted(regs, reverse=True)]
+
+
+class RegionCache:
+    """A scan's point graph and the Level of each superpoint partition, built on first use."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()  # the background warm-up and a click may meet
+        self._scan: Scan | None = None
+        self._graph: PointGraph | None = None
+        self._levels: dict[int, tuple[Superpoints, Level]] = {}
+
+    def get(self, scan: Scan, partitions: list[Superpoints]) -> tuple[PointGraph, list[Level]]:
+        with self._lock:
+            return self._get(scan, partitions)
+
+    def _get(self, scan: Scan, partitions: list[Superpoints]) -> tuple[PointGraph, list[Level]]:
+        if self._scan is not scan:
+            self._scan, self._graph, self._levels = scan, point_graph(scan), {}
+        out = []
+        for sp in partitions:
+            hit = self._levels.get(id(sp))
+            if hit is None or hit[0] is not sp:
+                hit = (sp, level(self._graph, sp))
+                self._levels[id(sp)] = hit
+            out.append(hit[1])
+        return self._graph, out
+
+
+def prototype_probabilities(prompt, scan: Scan, superpoints: Superpoints, parts) -> np.ndarray:
+    """(N, parts) per-point part probabilities of the prototype detector's superpoint classifier
+    (its MLP's softmax; parts it never saw get 0). None when the prompt is not a prototype's."""
+    from pipeline.detectors.prototype import _forward, superpoint_features
+
+    if prompt is None or "w0" not in prompt.tensors:
+        return None
+    known = list(prompt.meta.get("parts", []))
+    probs = _forward(prompt.tensors, superpoint_features(scan, superpoints))
+    cols = [probs[:, known.index(p) + 1] if p in known else np.zeros(superpoints.count) for p in parts]
+    return np.stack(cols, axis=1)[superpoints.labels].astype(np.float32)
