@@ -40,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--project", default=None, help="project folder for the store (default: a temporary one)")
     parser.add_argument("--orders", type=int, default=1, help="label the shapes in this many orders (the file order, then seeded shuffles)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the shuffled orders")
+    parser.add_argument("--pick", choices=("file", "random", "active"), default="file",
+                        help="first order: the file order, a seeded shuffle, or pipeline.active's choice of what to label next"
+                        " (then, with --orders N, the file order and N-2 shuffles)")
     parser.add_argument("--json", dest="json_path", default=None, help="write the per-shape table as JSON")
 
 
@@ -58,7 +61,10 @@ def run(args: argparse.Namespace) -> int:
     files = files[: args.limit] if args.limit else files
     scans, ids = [load_labeled(f) for f in files], [f.stem for f in files]
     rng = np.random.default_rng(args.seed)
-    orders = [np.arange(len(files))] + [rng.permutation(len(files)) for _ in range(args.orders - 1)]
+    first = rng.permutation(len(files)) if args.pick == "random" else np.arange(len(files))
+    orders = [first] + [rng.permutation(len(files)) for _ in range(args.orders - 1)]
+    if args.pick == "active" and args.orders > 1:  # compared in the same run: active, file order, shuffles
+        orders = [first, np.arange(len(files))] + orders[1:-1]
     scenes: dict[str, object] = {}  # each shape's views and superpoints, shared by the orders
     scratch: dict[str, int] = {}  # each shape's from-nothing clicks, the same in every order
     rows = []
@@ -69,12 +75,15 @@ def run(args: argparse.Namespace) -> int:
             log = print if args.orders == 1 else (lambda line, k=k: print(f"order {k}: {line}"))
             picked = [int(i) for i in order]
             shapes = [scans[i] for i in picked]
-            for row in simulate(shapes, [ids[i] for i in picked], args.category, spec, folder, log, scenes, scratch):
+            pick = _active if args.pick == "active" and k == 0 else None
+            for row in simulate(shapes, [ids[i] for i in picked], args.category, spec, folder, log, scenes, scratch, pick):
                 rows.append({**row, "order": k})
     result = {
         "category": args.category,
         "detector": spec,
         "orders": args.orders,
+        "pick": args.pick,
+        "total_clicks": [sum(r["clicks"] for r in rows if r["order"] == k) for k in range(args.orders)],
         "shapes": rows,
         "mean_clicks": round(statistics.mean(r["clicks"] for r in rows), 2),
         "mean_scratch_clicks": round(statistics.mean(r["scratch_clicks"] for r in rows), 2),
@@ -163,8 +172,17 @@ def trend(rows: list[dict]) -> dict | None:
     }
 
 
+def _active(scans, ids, store, category, spec, detector, scenes):
+    """--pick active: pipeline.active chooses each next shape with the store as it is then."""
+    from pipeline.active import active_sequence
+    from pipeline.scene import prepare, propose
+
+    return active_sequence(scans, ids, store, category, spec, detector, scenes, prepare, propose)
+
+
 def simulate(
-    scans, ids, category: str, spec: str, folder: Path, log=print, scenes: dict | None = None, scratch: dict | None = None
+    scans, ids, category: str, spec: str, folder: Path, log=print, scenes: dict | None = None, scratch: dict | None = None,
+    pick=None,
 ) -> list[dict]:
     """Label `scans` one after another in a project at `folder`; one row per shape.
 
@@ -191,7 +209,8 @@ def simulate(
     try:
         scenes = {} if scenes is None else scenes
         scratch = {} if scratch is None else scratch
-        for stored, (scan, shape_id) in enumerate(zip(scans, ids)):
+        sequence = pick(scans, ids, store, category, spec, detector, scenes) if pick else range(len(scans))
+        for stored, (scan, shape_id) in enumerate((scans[i], ids[i]) for i in sequence):
             gt_sem, gt_ins = global_instances(scan.sem, scan.ins)
             if shape_id not in scenes:
                 scenes[shape_id] = prepare(scan)
