@@ -22,6 +22,8 @@ COMMANDS = {
     "tune": "run prompt tuning for a category in the foreground",
     "worker": "run the background tuning worker of a project",
     "simulate": "a simulated annotator: clicks per shape as the store grows",
+    "label": "propose every scan of a project in batch (local pool or Ray), or import outside predictions",
+    "queue": "list a project's scans in review order (confidence, iou, active)",
 }
 
 

@@ -94,6 +94,28 @@ class PromptVersion:
 
 
 @dataclass(frozen=True)
+class PredictionRow:
+    """A scan's recorded prediction (`partslip label` or an import); files under predictions/."""
+
+    scan: str  # the scan's file name under scans/
+    category: str | None
+    content_hash: str  # of the scan file (and its sidecar) the prediction was made from
+    detector: str  # prompt key of the detector, or "import" for predictions made elsewhere
+    prompt_version: int | None  # None: no prompt (zero-shot) or imported
+    confidence: float
+    status: str  # predicted | in review (pushed and stale are derived: pipeline.review)
+    file: str  # stem relative to the project folder: predictions/<scan stem>
+    source: str  # "label" or "import"
+    iou: float | None  # part mIoU against the scan's own ground truth, where it has one
+    seconds: float
+    created: str
+    updated: str
+
+
+PREDICTION_STATES = ("predicted", "in review")
+
+
+@dataclass(frozen=True)
 class NewVersion:
     """A prompt a worker finished writing under a temporary stem, to publish in `finish_job`."""
 
@@ -152,7 +174,18 @@ def _migrate_1(db: sqlite_utils.Database) -> None:
     db["jobs"].create_index(["category", "state"])
 
 
-MIGRATIONS: tuple[Callable[[sqlite_utils.Database], None], ...] = (_migrate_1,)
+def _migrate_2(db: sqlite_utils.Database) -> None:
+    """Batch predictions (`partslip label`, imports): one row per scan, keyed by its file name."""
+    db["predictions"].create(
+        {"scan": str, "category": str, "content_hash": str, "detector": str, "prompt_version": int, "confidence": float,
+         "status": str, "file": str, "source": str, "iou": float, "seconds": float, "created": str, "updated": str},
+        pk="scan",
+        not_null={"content_hash", "detector", "confidence", "status", "file", "source", "created", "updated"},
+    )
+    db["predictions"].create_index(["category", "confidence"])
+
+
+MIGRATIONS: tuple[Callable[[sqlite_utils.Database], None], ...] = (_migrate_1, _migrate_2)
 SCHEMA_VERSION = len(MIGRATIONS)
 
 
@@ -467,6 +500,36 @@ class Store:
         newest = versions[-1]
         return newest.version, load_prompt(self.folder / newest.file)
 
+    # ------------------------------------------------------------ batch predictions
+
+    def record_prediction(self, row: PredictionRow) -> None:
+        """Insert or replace the scan's prediction row (its files are written before this)."""
+        if row.status not in PREDICTION_STATES:
+            raise StoreError(f"prediction status {row.status!r}: use one of {', '.join(PREDICTION_STATES)}")
+        values = [row.scan, row.category, row.content_hash, row.detector, row.prompt_version, float(row.confidence),
+                  row.status, row.file, row.source, row.iou, float(row.seconds), row.created, row.updated]
+        self._tx(lambda db: db.execute(
+            "INSERT OR REPLACE INTO predictions (scan, category, content_hash, detector, prompt_version, confidence, status,"
+            " file, source, iou, seconds, created, updated) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", values))
+
+    def predictions(self, category: str | None = None) -> list[PredictionRow]:
+        sql = "SELECT * FROM predictions" + (" WHERE category = ?" if category else "") + " ORDER BY scan"
+        rows = self._tx(lambda db: list(db.query(sql, [category] if category else [])), write=False)
+        return [_prediction_row(r) for r in rows]
+
+    def prediction(self, scan: str) -> PredictionRow | None:
+        rows = self._tx(lambda db: list(db.query("SELECT * FROM predictions WHERE scan = ?", [scan])), write=False)
+        return _prediction_row(rows[0]) if rows else None
+
+    def set_prediction_status(self, scan: str, status: str) -> None:
+        """Mark a scan's prediction `predicted` or `in review` (the app's Queue opened it)."""
+        if status not in PREDICTION_STATES:
+            raise StoreError(f"prediction status {status!r}: use one of {', '.join(PREDICTION_STATES)}")
+        done = self._tx(lambda db: db.execute("UPDATE predictions SET status=?, updated=? WHERE scan=?",
+                                              [status, now_iso(), scan]).rowcount)
+        if not done:
+            raise StoreError(f"{self.path}: holds no prediction of scan {scan!r}; run `partslip label --project {self.folder}`")
+
     # ------------------------------------------------------------ tuning jobs
 
     def jobs(self, category: str | None = None, states: Sequence[str] | None = None) -> list[Job]:
@@ -677,6 +740,12 @@ def _enqueue(db: sqlite_utils.Database, category: str, stamp: str) -> int:
 def _shape_info(r: dict) -> ShapeInfo:
     return ShapeInfo(r["id"], r["category"], r["source"], r["points"], r["revision"], r["who"] or "", r["created"],
                      r["updated"], r["scan_file"], r["label_file"])
+
+
+def _prediction_row(r: dict) -> PredictionRow:
+    return PredictionRow(r["scan"], r["category"], r["content_hash"], r["detector"], r["prompt_version"],
+                         float(r["confidence"]), r["status"], r["file"], r["source"], r["iou"], float(r["seconds"] or 0.0),
+                         r["created"], r["updated"])
 
 
 def _job(r: dict) -> Job:
