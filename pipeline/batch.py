@@ -19,6 +19,7 @@ from __future__ import annotations
 import fnmatch
 import json
 import os
+import resource
 import sys
 import time
 from dataclasses import dataclass, field
@@ -130,6 +131,7 @@ def label_one(scan_path: str | Path, category: str, parts: Sequence[str], detect
         seconds=time.perf_counter() - wall, cpu_seconds=time.process_time() - cpu,
         content_hash=scan_hash or content_hash(path), descriptor=shape_descriptor(scan, scene.superpoints),
         iou=None if gt is None else part_miou(np.asarray(seg.sem), gt, len(parts)),
+        peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,  # KiB on Linux
     )
 
 

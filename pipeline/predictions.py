@@ -44,6 +44,7 @@ class Prediction:
     descriptor: np.ndarray | None = None  # pipeline.active.shape_descriptor, for --order active
     iou: float | None = None  # part mIoU against the scan's own labels, where it has them
     source: str = "label"
+    peak_mb: float = 0.0  # peak resident memory of the worker process that made it
 
 
 def content_hash(path: Path) -> str:
@@ -90,6 +91,7 @@ def write_prediction(project_folder: Path, prediction: Prediction) -> str:
         "confidence": round(float(prediction.confidence), 6),
         "seconds": round(float(prediction.seconds), 4),
         "cpu_seconds": round(float(prediction.cpu_seconds), 4),
+        "peak_mb": round(float(prediction.peak_mb), 1),
         "content_hash": prediction.content_hash,
         "iou": None if prediction.iou is None else round(float(prediction.iou), 6),
         "source": prediction.source,
@@ -126,7 +128,7 @@ def read_prediction(project_folder: Path, scan: str) -> Prediction:
         prompt_version=meta.get("prompt_version"), confidence=float(meta.get("confidence", 0.0)),
         seconds=float(meta.get("seconds", 0.0)), cpu_seconds=float(meta.get("cpu_seconds", 0.0)),
         content_hash=meta.get("content_hash", ""), descriptor=arrays.get("descriptor"), iou=meta.get("iou"),
-        source=meta.get("source", "label"),
+        source=meta.get("source", "label"), peak_mb=float(meta.get("peak_mb", 0.0)),
     )
 
 

@@ -1,4 +1,4 @@
-"""Measure speed: `partslip bench load|pipeline|detect|store|app|superpoints` prints measured numbers."""
+"""Measure speed: `partslip bench load|pipeline|detect|store|app|superpoints|label` prints measured numbers."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ TARGETS = {
     "detect": "detector forward time for 10 views",
     "store": "pushes per second and list/load times of the few-shot store",
     "app": "server-side click-to-recolor and load latency",
+    "label": "partslip label scans per minute: local 1 and 2 workers, ray 2 workers",
 }
 
 
