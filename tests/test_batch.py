@@ -25,7 +25,7 @@ from pipeline.errors import PartslipError
 from pipeline.export import export_json, export_label_npy
 from pipeline.formats import load_scan
 from pipeline.predictions import read_prediction
-from pipeline.review import queue
+from pipeline.review_queue import queue
 from pipeline.store import Store
 from pipeline.worker import run_job, worker_token
 

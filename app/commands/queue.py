@@ -19,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from pipeline.atomic import atomic_write_bytes
-    from pipeline.review import queue
+    from pipeline.review_queue import queue
 
     rows = queue(args.project, args.order)
     print(f"{'scan':<32}{'category':<20}{'confidence':>11}  status")
