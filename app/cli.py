@@ -24,6 +24,7 @@ COMMANDS = {
     "simulate": "a simulated annotator: clicks per shape as the store grows",
     "label": "propose every scan of a project in batch (local pool or Ray), or import outside predictions",
     "queue": "list a project's scans in review order (confidence, iou, active)",
+    "review": "per-part IoU / AP50 of a prediction file against a scan's own labels",
 }
 
 
