@@ -17,6 +17,7 @@ module, never the reverse. Events, each called with the ClientView:
     status   view.status changed          store   the store changed (push, polling)
     scans    the project's scan list changed (upload, push)
     review   view.review_rows changed
+    queue    the review queue changed (a scan opened from it, accepted, pushed)
 """
 
 from __future__ import annotations
@@ -251,6 +252,36 @@ class Controller(ToolActions):
         shape_id = self._store().push(scan, category, source=view.key)
         self.emit_all("scans")
         self.emit_all("store")
+        return shape_id
+
+    # ------------------------------------------------------------ actions: the review queue (pipeline.review_queue)
+    def queue_rows(self, order: str = "confidence") -> list:
+        from pipeline.review_queue import queue
+
+        return queue(self.project.folder, order, store=self._store())
+
+    def queue_next(self, view: ClientView, order: str = "confidence") -> str:
+        """Open the next scan to review with its prediction as the proposal (one undo step)."""
+        from pipeline.predictions import read_prediction, to_segmentation
+
+        rows = [r for r in self.queue_rows(order) if r.status in ("predicted", "stale", "in review") and r.scan != view.key]
+        rows = [r for r in rows if r.status != "in review"] or rows  # ones nobody opened yet first
+        if not rows:
+            raise ScanError("the review queue is empty: `partslip label --project DIR` proposes the project's scans")
+        key = rows[0].scan
+        prediction = read_prediction(self.project.folder, key)
+        self.load(view, key)
+        if prediction.category:
+            view.category = prediction.category
+        view.session.set_segmentation(to_segmentation(prediction), name="queue")
+        self._store().set_prediction_status(key, "in review")
+        self.emit_all("queue")
+        return key
+
+    def accept(self, view: ClientView) -> object:
+        """Push the scan as it is (the prediction, or what the user made of it)."""
+        shape_id = self.push(view)
+        self.emit_all("queue")
         return shape_id
 
     def export(self, out_dir: Path, keys: list[str]) -> list[Path]:

@@ -201,9 +201,9 @@ def run_ray(tasks: Sequence[Task], prompts: dict, workers: int, address: str | N
 
 # ------------------------------------------------------------------ the driver
 
-def scan_category(path: Path, project) -> str | None:
-    """A scan's category: its sidecar JSON's, its own (formats that carry one), else the project's
-    only category; None when it has none."""
+def scan_category(path: Path, project, load: bool = True) -> str | None:
+    """A scan's category: its sidecar JSON's, its own (formats that carry one; read only with
+    `load`), else the project's only category; None when it has none."""
     sidecar = path.with_suffix(".json")
     if not path.is_dir() and sidecar.is_file():
         try:
@@ -214,6 +214,8 @@ def scan_category(path: Path, project) -> str | None:
             return str(meta["category"])
     if len(project.categories) == 1:
         return next(iter(project.categories))
+    if not load:
+        return None
     from pipeline.formats import load_scan
 
     return load_scan(path).category

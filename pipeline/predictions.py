@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.atomic import atomic_save_npz, atomic_write_bytes
-from pipeline.errors import PartslipError, ScanError
+from pipeline.errors import ScanError
 
 FOLDER = "predictions"
 HASH_CHUNK = 1 << 20
@@ -108,14 +107,17 @@ def read_prediction(project_folder: Path, scan: str) -> Prediction:
     stem = prediction_stem(project_folder, scan)
     hint = f"run `partslip label --project {project_folder} --force` to redo it"
     npz, meta_path = stem.with_suffix(".npz"), stem.with_suffix(".json")
+    from pipeline.formats import read_arrays
+
     try:
         meta = json.loads(meta_path.read_text())
-        with np.load(npz, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in ("sem", "ins", "instance_score", "descriptor") if k in z.files}
+        arrays = read_arrays(npz)
     except FileNotFoundError as exc:
         raise ScanError(f"{exc.filename}: prediction file is missing; {hint}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError, zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
-        raise ScanError(f"{stem}: prediction files are damaged ({type(exc).__name__}); {hint}") from None
+    except ScanError as exc:
+        raise ScanError(f"{exc}; {hint}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
+        raise ScanError(f"{meta_path}: prediction file is damaged ({type(exc).__name__}); {hint}") from None
     missing = [k for k in ("sem", "ins", "instance_score") if k not in arrays]
     if missing or not isinstance(meta, dict):
         raise ScanError(f"{npz}: prediction lacks {', '.join(missing) or 'its metadata'}; {hint}")
@@ -130,6 +132,17 @@ def read_prediction(project_folder: Path, scan: str) -> Prediction:
         content_hash=meta.get("content_hash", ""), descriptor=arrays.get("descriptor"), iou=meta.get("iou"),
         source=meta.get("source", "label"), peak_mb=float(meta.get("peak_mb", 0.0)),
     )
+
+
+def to_segmentation(prediction: Prediction):
+    """The prediction as a pipeline Segmentation (each instance's part is its points' part)."""
+    from pipeline.segmentation import Segmentation
+
+    count = len(prediction.instance_score)
+    part = np.zeros(count, np.int32)
+    labeled = prediction.ins >= 0
+    part[prediction.ins[labeled]] = prediction.sem[labeled]
+    return Segmentation(prediction.sem, prediction.ins, part, prediction.instance_score, tuple(prediction.parts))
 
 
 def clean_partial(project_folder: Path) -> int:
@@ -167,20 +180,16 @@ def read_outside(path: Path, n_points: int, parts: tuple[str, ...]) -> tuple[np.
         labels = read_label_npy(path)
         sem, ins = labels["semantic_seg"], labels.get("instance_seg")
     elif suffix == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                files = set(z.files)
-                sem_key = "sem" if "sem" in files else "semantic_seg" if "semantic_seg" in files else None
-                if sem_key is None:
-                    raise ScanError(f"{path}: holds no 'sem' (or 'semantic_seg') array; an outside prediction NPZ needs per-point sem and ins")
-                sem = z[sem_key]
-                ins_key = "ins" if "ins" in files else "instance_seg" if "instance_seg" in files else None
-                ins = z[ins_key] if ins_key else None
-                score = z["instance_score"] if "instance_score" in files else None
-        except PartslipError:
-            raise
-        except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
-            raise ScanError(f"{path}: cannot be read as an NPZ ({type(exc).__name__}); write it with numpy.savez") from None
+        from pipeline.formats import read_arrays
+
+        z = read_arrays(path)
+        sem_key = "sem" if "sem" in z else "semantic_seg" if "semantic_seg" in z else None
+        if sem_key is None:
+            raise ScanError(f"{path}: holds no 'sem' (or 'semantic_seg') array; an outside prediction NPZ needs per-point sem and ins")
+        sem = z[sem_key]
+        ins_key = "ins" if "ins" in z else "instance_seg" if "instance_seg" in z else None
+        ins = z[ins_key] if ins_key else None
+        score = z.get("instance_score")
     else:
         raise ScanError(f"{path}: unknown prediction format {suffix!r}; use label.npy, .npz (sem, ins) or our label .json")
     try:

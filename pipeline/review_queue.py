@@ -69,7 +69,7 @@ def queue(project_folder: str | Path, order: str = "confidence", store=None) -> 
                 category = row.category
             else:
                 try:
-                    category = scan_category(path, project)
+                    category = scan_category(path, project, load=False)  # cheap: the app lists often
                 except PartslipError:
                     category = None
             status = status_of(row, path.name in pushed, newest.get(category))

@@ -43,7 +43,7 @@ def escape(text: str) -> str:
     return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
 
 
-PANELS = ("scan", "parts", "edit", "store", "export", "review")  # app/panels/<name>.py, top to bottom
+PANELS = ("scan", "queue", "parts", "edit", "store", "export", "review")  # app/panels/<name>.py, top to bottom
 
 
 def build_all(controller, view) -> None:
