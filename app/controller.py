@@ -275,6 +275,7 @@ class Controller(ToolActions):
             view.category = prediction.category
         view.session.set_segmentation(to_segmentation(prediction), name="queue")
         self._store().set_prediction_status(key, "in review")
+        view.emit("scans")  # the scan list shows the opened scan
         self.emit_all("queue")
         return key
 
