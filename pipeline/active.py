@@ -1,17 +1,20 @@
-"""What to label next: rank unlabeled scans by how much labeling them should teach the detector.
+"""What to label next: rank unlabeled scans by how much labeling them should teach the detector,
+per click it should cost.
 
 A scan teaches most when many other unlabeled scans look like it (what the detector learns from
 it carries over), when those scans are far, in shape-descriptor space, from everything already
-stored (the store has not taught that yet), and when the detector is unsure on them (low
-confidence). `pick_order` scores each candidate by the uncertainty-weighted coverage it adds,
-sum_i (1 - confidence_i) * max(0, d_i - |x_i - x_k|), with d_i scan i's distance to the nearest
-stored (or already picked) shape, and picks greedily (facility location, as in core-set active
-learning). With an empty store d_i is the pool's largest distance, so the first pick is the most
-central scan, not an outlier.
+stored, and when the detector is unsure on them (low confidence). `pick_order` scores candidate k
+by the uncertainty-weighted coverage it adds, sum_i (1 - confidence_i) * max(0, d_i - |x_i - x_k|)
+with d_i scan i's distance to the nearest stored (or already picked) shape (facility location,
+as in core-set active learning), divided by what labeling k should cost in clicks (cost-sensitive
+active learning): its superpoints weighted by the proposal's doubt (`expected_clicks`), or all
+its superpoints before any prompt exists. Without the cost term the first pick was the most
+central shape, and on Refrigerator and Oven that was the one costing the most clicks from
+nothing (90 and 118), paid in full because nothing proposes the first shape.
 
-The descriptor is a small global one (extents, pairwise-distance and height histograms, normal
-directions, superpoint statistics) computed from the scan and its superpoints, standardized over
-the pool; it is independent of the detector, so it ranks scans for any backend.
+The descriptor is a small global one (extents, pairwise-distance, height and radial histograms,
+normal directions, superpoint statistics) computed from the scan and its superpoints and
+standardized over the pool; it is independent of the detector, so it ranks scans for any backend.
 """
 
 from __future__ import annotations
@@ -69,6 +72,17 @@ def confidence(seg: Segmentation) -> float:
     return float(np.clip((size * scores).sum() / max(size.sum(), 1.0), 0.0, 1.0))
 
 
+def expected_clicks(seg: Segmentation, superpoints: Superpoints) -> float:
+    """What fixing a proposal should cost, without ground truth: its superpoints weighted by how
+    unsure the proposal is where they lie (an instance's score; 'other' counts as half sure)."""
+    score = np.asarray(seg.instance_score, np.float64)
+    ins = np.asarray(seg.ins)
+    point_doubt = np.where(ins >= 0, 1.0 - score[np.maximum(ins, 0)] if score.size else 0.5, 0.5)
+    doubt = np.bincount(superpoints.labels, weights=point_doubt, minlength=superpoints.count)
+    size = np.maximum(np.bincount(superpoints.labels, minlength=superpoints.count), 1)
+    return float((doubt / size).sum()) + 1.0
+
+
 def _standardize(x: np.ndarray) -> np.ndarray:
     x = np.asarray(x, np.float64)
     return (x - x.mean(axis=0)) / np.maximum(x.std(axis=0), 1e-6)
@@ -79,6 +93,7 @@ def pick_order(
     stored: np.ndarray | None = None,
     confidences: Sequence[float | None] | None = None,
     count: int | None = None,
+    costs: Sequence[float] | None = None,
 ) -> list[int]:
     """Indices of `candidates` (C, D) in the order to label them (the first `count`, default all).
 
@@ -104,6 +119,8 @@ def pick_order(
     left = np.ones(c, bool)
     for _ in range(c if count is None else min(count, c)):
         gain = (weight[:, None] * np.maximum(0.0, nearest[:, None] - pair)).sum(axis=0)  # (C,) per candidate k
+        if costs is not None:
+            gain = gain / np.maximum(np.asarray(costs, np.float64), 1e-6)
         gain[~left] = -np.inf
         k = int(np.argmax(gain))
         order.append(k)
@@ -140,13 +157,16 @@ def active_sequence(
     while left:
         newest = store.newest_prompt(category, spec)
         confs: list[float | None] = [None] * len(left)
+        costs = [float(scenes[ids[i]].superpoints.count) for i in left]
         if newest is not None:
             for k, i in enumerate(left):
                 try:
-                    confs[k] = confidence(propose(scenes[ids[i]], scans[i].parts, detector, newest[1])[1])
+                    seg = propose(scenes[ids[i]], scans[i].parts, detector, newest[1])[1]
                 except DetectorError:
-                    confs[k] = None
-        k = pick_order(desc[left], desc[done] if done else None, confs, count=1)[0]
+                    continue
+                confs[k] = confidence(seg)
+                costs[k] = expected_clicks(seg, scenes[ids[i]].superpoints)
+        k = pick_order(desc[left], desc[done] if done else None, confs, count=1, costs=costs)[0]
         i = left.pop(k)
         done.append(i)
         yield i

@@ -114,8 +114,11 @@ def _active(project, store, rows: list[QueueRow]) -> list[QueueRow]:
     rest = sorted((r for r in rows if r not in candidates), key=lambda r: _key(r, "confidence"))
     if not candidates:
         return rest
+    # cost: pipeline.active.expected_clicks needs the superpoints; the descriptor keeps their
+    # log count, so the doubt is spread evenly over them here
+    costs = [float(np.exp(desc[r.scan][-4])) * (1.0 - (r.confidence or 0.0)) + 1.0 for r in candidates]
     order = pick_order(np.stack([desc[r.scan] for r in candidates]), np.stack(stored) if stored else None,
-                       [r.confidence for r in candidates])
+                       [r.confidence for r in candidates], costs=costs)
     return [candidates[i] for i in order] + rest
 
 
