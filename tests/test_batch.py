@@ -191,12 +191,17 @@ def test_import_outside_predictions_with_a_bad_one(tuned, tmp_path):
     export_label_npy(kettle, outside / "Kettle_1.npy")
     np.savez(outside / "Kettle_0.npz", sem=np.zeros(10, np.int32), ins=np.zeros(10, np.int32))  # wrong length
     (outside / "Nothing_3.npz").write_bytes(b"garbage")
+    (folder / "scans" / "Table_1.npz").write_bytes((ROOT / "projects" / "demo" / "scans" / "Table_1.npz").read_bytes())
+    (folder / "scans" / "Table_1.json").write_text(json.dumps({"category": "Table"}))
+    with open(outside / "Table_1.npy", "wb") as f:  # a pickled object that is not an array: never unpickled
+        np.lib.format.write_array(f, np.array([Path("x")], dtype=object), allow_pickle=True)
     from pipeline.batch import import_predictions
 
     summary = import_predictions(folder, outside)
-    assert summary.labeled == 3 and summary.failed == 2
+    assert summary.labeled == 3 and summary.failed == 3
     reasons = {f.scan: f.reason for f in summary.failures}
-    assert set(reasons) == {"Kettle_0.npz", "Nothing_3.npz"} and all("\n" not in r for r in reasons.values())
+    assert set(reasons) == {"Kettle_0.npz", "Nothing_3.npz", "Table_1.npy"} and all("\n" not in r for r in reasons.values())
+    assert "Table_1.npy" in reasons["Table_1.npy"] and str(tmp_path) not in reasons["Table_1.npy"]
     assert "10 labels for a scan of" in reasons["Kettle_0.npz"] and "no scan named Nothing_3" in reasons["Nothing_3.npz"]
     p = read_prediction(folder, "Chair_1.npz")
     assert p.source == "import" and p.iou == pytest.approx(1.0) and np.array_equal(p.sem, chair1.sem)
