@@ -13,9 +13,10 @@ central shape, and on Refrigerator and Oven that was the one costing the most cl
 nothing (90 and 118), paid in full because nothing proposes the first shape.
 
 Measured (`partslip simulate --pick active --orders 3`, prototype detector, total clicks to label
-the whole category; random orders are simulate's seeded shuffles, seed 0): Refrigerator 377 vs
-file order 352 and random 326/354; Oven 402 vs 375 and 454/425; Table 1144 vs 1082 and 1334;
-Bottle 501 vs 409 and 516/467/444. Against the random orders' mean that is +11%, -9%, -14%, +5%:
+the whole category; random orders are simulate's seeded shuffles, seed 0, and for Table's
+second one `--pick random --seed 1`): Refrigerator 377 vs
+file order 352 and random 326/354; Oven 402 vs 375 and 454/425; Table 1144 vs 1082 and 1334/1240;
+Bottle 501 vs 409 and 516/467/444. Against the random orders' mean that is +11%, -9%, -11%, +5%:
 it does not reach the 15% target, and the file order beat it everywhere. What a shape costs
 from nothing (19 to 200 clicks in one category) decides a total more than what it teaches, and
 nothing known before labeling predicts that cost well (superpoint counts do not).
