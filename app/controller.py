@@ -19,6 +19,7 @@ module, never the reverse. Events, each called with the ClientView:
     review   a review started or ended (view.review, view.review_rows)
     orientation  the scan was turned (up axis, 90° turns): view.info holds the turned scan
     progress view.progress changed (the scan's background preparation; from that thread)
+    queue    the review queue changed (a scan opened from it, accepted, pushed)
 """
 
 from __future__ import annotations
@@ -302,6 +303,38 @@ class Controller(ToolActions, ReviewActions, OrientActions):
         self._pushed_versions[view.key] = version
         self.emit_all("scans")
         self.emit_all("store")
+        return shape_id
+
+    # ------------------------------------------------------------ actions: the review queue (pipeline.review_queue)
+    def queue_rows(self, order: str = "confidence") -> list:
+        from pipeline.review_queue import queue
+
+        return queue(self.project.folder, order, store=self._store())
+
+    def queue_next(self, view: ClientView, order: str = "confidence") -> str:
+        """Open the next scan to review with its prediction as the proposal (one undo step)."""
+        from pipeline.predictions import read_prediction, to_segmentation
+
+        rows = [r for r in self.queue_rows(order) if r.status in ("predicted", "stale", "in review") and r.scan != view.key]
+        rows = [r for r in rows if r.status != "in review"] or rows  # ones nobody opened yet first
+        if not rows:
+            raise ScanError("the review queue is empty: `partslip label --project DIR` proposes the project's scans")
+        key = rows[0].scan
+        prediction = read_prediction(self.project.folder, key)
+        self.load(view, key)
+        if prediction.category:
+            view.category = prediction.category
+        session = self.registry.get(key)  # the shared session (waits for the scan's superpoints)
+        session.set_segmentation(to_segmentation(prediction), name="queue")
+        self._store().set_prediction_status(key, "in review")
+        view.emit("scans")  # the scan list shows the opened scan
+        self.emit_all("queue")
+        return key
+
+    def accept(self, view: ClientView) -> object:
+        """Push the scan as it is (the prediction, or what the user made of it)."""
+        shape_id = self.push(view)
+        self.emit_all("queue")
         return shape_id
 
     def export(self, out_dir: Path, keys: list[str]) -> list[Path]:

@@ -1,4 +1,4 @@
-"""Measure speed: `partslip bench load|pipeline|detect|store|app|superpoints|orientation` prints measured numbers."""
+"""Measure speed: `partslip bench load|pipeline|detect|store|app|superpoints|orientation|label` prints measured numbers."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ TARGETS = {
     "store": "pushes per second and list/load times of the few-shot store",
     "app": "server-side click-to-recolor and load latency",
     "orientation": "prototype proposal of a z-up chair, lying vs turned upright (Up axis z)",
+    "label": "partslip label scans per minute: local 1 and 2 workers, ray 2 workers",
 }
 
 

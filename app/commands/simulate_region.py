@@ -11,7 +11,8 @@ import numpy as np
 
 
 def simulate_regions(
-    scans, ids, category: str, spec: str, folder: Path, log=print, scenes: dict | None = None, scratch: dict | None = None
+    scans, ids, category: str, spec: str, folder: Path, log=print, scenes: dict | None = None, scratch: dict | None = None,
+    pick=None,
 ) -> list[dict]:
     """`simulate` with the region-click annotator (app.annotator, AGILE3D's click protocol):
     the same rows, plus per-instance clicks, NoC@80/85/90 and IoU after one click, with the
@@ -40,10 +41,12 @@ def simulate_regions(
     scratch = {} if scratch is None else scratch
     rows = []
     try:
-        for stored, (scan, shape_id) in enumerate(zip(scans, ids)):
+        plain = {k: v[0] for k, v in scenes.items()}  # `pick` (simulate --pick) sees prepared scenes only
+        sequence = pick(scans, ids, store, category, spec, detector, plain) if pick else range(len(scans))
+        for stored, (scan, shape_id) in enumerate((scans[i], ids[i]) for i in sequence):
             gt_sem, gt_ins = global_instances(scan.sem, scan.ins)
             if shape_id not in scenes:
-                scene = prepare(scan)
+                scene = plain[shape_id] if shape_id in plain else prepare(scan)
                 levels = compute_levels(scan, known={0.05: scene.superpoints})
                 scenes[shape_id] = (scene, levels, knn_edges(scan.xyz, 10))
             scene, levels, edges = scenes[shape_id]
