@@ -186,11 +186,14 @@ class Controller(ToolActions, ReviewActions, OrientActions):
         view.status = text
         view.emit("status")
 
-    def load(self, view: ClientView, key: str) -> None:
+    def load(self, view: ClientView, key: str, first: bool = False) -> None:
         """Show the scan at once (its own labels or colors); the shared session is attached when
-        the scan's background preparation has its superpoints (a progress bar meanwhile)."""
+        the scan's background preparation has its superpoints (a progress bar meanwhile).
+        `first`: the tab's opening load, which yields to any scan the user opened meanwhile."""
         info = self.info(key)
         with view.lock:
+            if first and view.key is not None:
+                return
             if view.review is not None and view.review_saved is not None:
                 view.mode = view.review_saved[0]  # a load ends a review: back to the coloring before it
             view.key, view.info, view.session, view.review, view.review_rows = key, info, None, None, []

@@ -8,7 +8,6 @@ on one scan share one session), records a reversible change and schedules an aut
 from __future__ import annotations
 
 import json
-import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -16,6 +15,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from app.autosave import Autosaver
+from app.session_lock import SessionLock
 from app.labels import _components, _members, global_instances, majority_labels  # noqa: F401 (re-exported)
 from pipeline.errors import ScanError
 from pipeline.scan import Scan
@@ -84,7 +84,7 @@ class EditSession:
         self.superpoints = superpoints
         self.reg = float(reg)
         self.recut = recut
-        self.lock = threading.RLock()
+        self.lock = SessionLock()  # change listeners run after its release (app/session_lock.py)
         self.parts: tuple[str, ...] = tuple(parts) or scan.parts
         self.sem = np.full(scan.n, -1, np.int32)
         self.ins = np.full(scan.n, -1, np.int32)
@@ -174,7 +174,7 @@ class EditSession:
         return bool(self._redo)
 
     def on_change(self, listener: Callable[[EditSession], None]) -> None:
-        """Call `listener(session)` after every change (under the session lock: keep it short)."""
+        """Call `listener(session)` after every change, once the session lock is released."""
         self._listeners.append(listener)
 
     # ----- commands -----
@@ -399,8 +399,8 @@ class EditSession:
         if self._autosave is not None:
             with self.lock:
                 self._autosave.schedule(self._state_arrays())
-        for listener in list(self._listeners):
-            listener(self)
+        listeners = list(self._listeners)
+        self.lock.after_release(lambda: [listener(self) for listener in listeners])
 
     def _state_arrays(self) -> dict[str, np.ndarray]:
         return {

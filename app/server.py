@@ -132,8 +132,8 @@ class Studio:
         view.css = self._css_size(view)
         if keys:
             remembered = self._remembered(view)
-            if view.key is None:  # unless the user opened a scan meanwhile
-                guard(view, self.controller.load, view, remembered if remembered in keys else keys[0])
+            if view.key is None:  # unless the user opened a scan meanwhile (load checks again, under the tab's lock)
+                guard(view, lambda: self.controller.load(view, remembered if remembered in keys else keys[0], first=True))
 
     def _storage_key(self) -> str:
         return f"partslip-scan:{self.controller.project.folder}"

@@ -85,7 +85,7 @@ def test_load_shows_the_scan_centered_and_colored_by_its_labels(studio):
     kettle = next(o for o in c.props("Scan")["options"] if o.startswith("Kettle_0"))
     c.set_value("Scan", kettle)
     c.click_button("Load scan")
-    c.wait(lambda: "Kettle_0.npz" in c.texts() and re.search(r"\d+ superpoints", c.texts()), 60, "the kettle")
+    c.wait(lambda: re.search(r"\*\*Kettle_0\.npz\*\*: [\d,]+ points, \d+ superpoints", c.texts()), 60, "the kettle")
     c.wait(lambda: "spout" in c.texts(), 10, "the kettle legend")
     assert c.value("Category") == "Kettle"
     # every part of the kettle in one color: not the previous scan's colors on the kettle's points
@@ -272,7 +272,7 @@ def test_good_upload_is_added_and_loaded(studio):
     xyz = rng.normal(size=(500, 3))
     text = "\n".join(" ".join(f"{v:.5f}" for v in row) for row in xyz).encode()
     c.upload("Upload scan", "blob.xyz", text)
-    c.wait(lambda: "blob.xyz" in c.texts() and re.search(r"\d+ superpoints", c.texts()), 60, "the uploaded scan")
+    c.wait(lambda: re.search(r"\*\*blob\.xyz\*\*: [\d,]+ points, \d+ superpoints", c.texts()), 60, "the uploaded scan")
     assert (studio.project.scans_dir / "blob.xyz").exists() and len(c.points()) == 500
     c.wait(lambda: c.value("Scan") == "blob.xyz (new)", 5, "the uploaded scan selected in the list")
     c.click_button("Load scan")  # Load now loads what the list shows: the upload, not the previous scan
@@ -506,7 +506,7 @@ def test_switching_scans_clears_the_previous_scans_lines(studio):
     kettle = next(o for o in c.props("Scan")["options"] if o.startswith("Kettle_0"))
     c.set_value("Scan", kettle)
     c.click_button("Load scan")
-    c.wait(lambda: "Kettle_0.npz" in c.texts() and re.search(r"\d+ superpoints", c.texts()), 60, "the kettle")
+    c.wait(lambda: re.search(r"\*\*Kettle_0\.npz\*\*: [\d,]+ points, \d+ superpoints", c.texts()), 60, "the kettle")
     assert "Proposed" not in c.texts() and "| leg |" not in c.texts()
     assert c.props("Jump to worst part")["disabled"] and c.props("Leave review")["disabled"]
     view = next(iter(studio.views.values()))
@@ -519,7 +519,7 @@ def test_reload_opens_the_scan_the_tab_was_on(studio):
     kettle = next(o for o in c.props("Scan")["options"] if o.startswith("Kettle_0"))
     c.set_value("Scan", kettle)
     c.click_button("Load scan")
-    c.wait(lambda: "Kettle_0.npz" in c.texts() and re.search(r"\d+ superpoints", c.texts()), 60, "the kettle")
+    c.wait(lambda: re.search(r"\*\*Kettle_0\.npz\*\*: [\d,]+ points, \d+ superpoints", c.texts()), 60, "the kettle")
     storage = c.storage
     c.close()
     again = ViserClient(studio.port, storage=storage)  # the same browser, reloaded

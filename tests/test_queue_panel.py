@@ -56,7 +56,7 @@ def test_queue_lists_next_opens_the_prediction_and_accept_pushes_it(studio):
     assert "2 to review of 9 scans" in text and "unlabeled" in text
 
     c.click_button("Next")
-    c.wait(lambda: "Chair_1.npz" in c.texts() and re.search(r"\d+ superpoints", c.texts())
+    c.wait(lambda: re.search(r"\*\*Chair_1\.npz\*\*: [\d,]+ points, \d+ superpoints", c.texts())
            and "in review" in c.texts(), 60, "Chair_1 opened from the queue")
     session = studio.registry.get("Chair_1.npz")
     c.wait(lambda: np.array_equal(session.sem, studio.low_sem), 30, "the prediction as the proposal")
