@@ -633,3 +633,43 @@ def test_up_axis_and_quarter_turns(studio, tmp_path):
     # exports go back to the file's own coordinates
     assert np.allclose(view.session.labeled_scan().original_xyz(), load_scan(zup).original_xyz(), atol=1e-4)
     c.close()
+
+
+def test_the_granularity_slider_never_changes_a_label(studio):
+    """Labels are per point: a coarser cut only regroups what one click selects (it used to give
+    each new superpoint its majority label, so small parts such as the chair's wheels vanished)."""
+    c = connect(studio)
+    s = session_of(studio, c)
+    sem, ins, count = s.sem.copy(), s.ins.copy(), s.superpoints.count
+    c.set_value("Granularity", 0.3)  # the coarsest cut the slider allows
+    c.wait(lambda: s.superpoints.count < count, 60, "the coarse re-cut")
+    assert np.array_equal(s.sem, sem) and np.array_equal(s.ins, ins)
+    c.set_value("Granularity", 0.05)
+    c.wait(lambda: s.superpoints.count > 0.5 * count and s.reg == 0.05, 60, "the re-cut back")
+    assert np.array_equal(s.sem, sem) and np.array_equal(s.ins, ins)
+    c.close()
+
+
+def test_next_click_names_the_instance_the_click_really_makes_after_an_undo(studio):
+    c = connect(studio)
+    s = session_of(studio, c)
+    view = next(iter(studio.views.values()))
+    point, origin, direction = front_point(c, studio)
+    c.click_button("5 wheel")
+    c.wait(lambda: view.active_part == 4, 5, "active part")
+    c.set_value("Tool", "paint")
+    c.wait(lambda: view.tool == "paint", 5, "paint tool")
+    c.click_button("New instance")
+    c.click_scene(origin, direction)
+    c.wait(lambda: view.active_instance is not None and (s.ins == view.active_instance).any(), 10, "the new instance")
+    made = view.active_instance
+    c.wait(lambda: f"next click: instance {made}" in c.texts(), 10, "the legend naming the instance")
+    c.wait(lambda: not c.props("Undo")["disabled"], 5, "undo enabled")
+    c.click_button("Undo")
+    c.wait(lambda: not (s.ins == made).any(), 10, "the instance undone")
+    c.wait(lambda: re.search(r"next click: (new )?instance (\d+)", c.texts()), 10, "the legend after the undo")
+    named = int(re.search(r"next click: (?:new )?instance (\d+)", c.texts())[1])
+    c.click_scene(origin, direction)  # the legend's number is the id this click gives
+    c.wait(lambda: (s.sem[point] == 4) and s.ins[point] >= 0, 10, "the click after the undo")
+    assert int(s.ins[point]) == named
+    c.close()
