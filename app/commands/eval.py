@@ -99,7 +99,19 @@ def _protocol(args: argparse.Namespace, detector, options) -> int:
         raise ScanError("the protocol needs --train DIR (shapes to draw from) or --split dev; without them --shots takes one K")
     data = Path(args.data)
     train, test = pools(Path(args.train) if args.train else data, data, load_dev_split() if args.split else None)
-    grid = run_protocol(train, test, detector, args.shots, args.seeds or [args.seed], options, limit=args.limit)
+    import sys
+
+    from tqdm import tqdm
+
+    seeds = args.seeds or [args.seed]
+    bar = tqdm(total=len(args.shots) * len(seeds), desc="eval (K, seed)", unit="run", file=sys.stderr)
+
+    def progress(line: str) -> None:  # one line per finished (K, seed)
+        bar.write(line, file=sys.stderr)
+        bar.update(1)
+
+    grid = run_protocol(train, test, detector, args.shots, seeds, options, limit=args.limit, progress=progress)
+    bar.close()
     print(format_grid(grid))
     if args.json:
         atomic_write_bytes(args.json, json.dumps(grid.to_json(), indent=1).encode())
