@@ -190,9 +190,9 @@ def _timed_studio():
             self._load_t0 = self._load_cpu0 = time.perf_counter()
             load = self.controller.load  # the panels call the controller's load: time it there
 
-            def timed_load(view, key: str) -> None:
+            def timed_load(view, key: str, **kw) -> None:
                 self._load_t0, self._load_cpu0 = time.perf_counter(), time.thread_time()
-                load(view, key)
+                load(view, key, **kw)
 
             self.controller.load = timed_load
 
