@@ -6,7 +6,6 @@ Screenshots land in the test's tmp folder and in $PARTSLIP_SHOTS when set (look 
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import shutil
@@ -15,27 +14,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_browser import ARGS, CHROMIUM, wait_until
 
 from app.camera import PANEL_PAD_PX, PANEL_PX, projected_extent
 from app.server import Studio
 from pipeline.demo import generate, npz_bytes, write_demo_project
 
-CHROMIUM = shutil.which("chromium")
-ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"]
 WIDTH, HEIGHT = 1400, 900
 FREE_RIGHT = WIDTH - PANEL_PX - 2 * PANEL_PAD_PX  # the canvas left of the floating panel
 MASKS = [(0, 0, 330, 170), (0, HEIGHT - 80, 80, HEIGHT)]  # the WebGL notice (top left), the axes gizmo
 
 pytestmark = [pytest.mark.browser, pytest.mark.skipif(CHROMIUM is None, reason="Debian chromium is not installed (apt install chromium)")]
-
-
-def wait_until(predicate, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.2)
-    raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
 def colored(png: bytes) -> np.ndarray:
