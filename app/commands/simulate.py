@@ -207,6 +207,20 @@ def _active(scans, ids, store, category, spec, detector, scenes):
     return active_sequence(scans, ids, store, category, spec, detector, scenes, prepare, propose)
 
 
+def open_labeling(folder: Path, spec: str, category: str, parts):
+    """The simulated annotator's project at `folder`: detector and parts set, its store, the
+    detector and a worker token (shared by both annotators)."""
+    from pipeline.detectors import load_detector
+    from pipeline.project import Project
+    from pipeline.store import Store
+    from pipeline.worker import worker_token
+
+    project = Project.open(folder)
+    project.set_detector(spec)
+    project.set_parts(category, parts)
+    return Store(project), load_detector(spec), worker_token()
+
+
 def simulate(
     scans, ids, category: str, spec: str, folder: Path, log=print, scenes: dict | None = None, scratch: dict | None = None,
     pick=None,
@@ -218,20 +232,12 @@ def simulate(
     from dataclasses import replace
 
     from app.editing import EditSession, global_instances
-    from pipeline.detectors import load_detector
     from pipeline.errors import DetectorError
-    from pipeline.project import Project
     from pipeline.scene import prepare, propose
-    from pipeline.store import Store
-    from pipeline.worker import run_job, worker_token
+    from pipeline.worker import run_job
 
-    project = Project.open(folder)
-    project.set_detector(spec)
     parts = scans[0].parts
-    project.set_parts(category, parts)
-    store = Store(project)
-    detector = load_detector(spec)
-    worker = worker_token()
+    store, detector, worker = open_labeling(folder, spec, category, parts)
     rows = []
     try:
         scenes = {} if scenes is None else scenes

@@ -19,24 +19,16 @@ def simulate_regions(
     store's proposal and from nothing. Each shape's session gets the region levels and, where
     the prompt is a prototype's, its per-point part probabilities (what the app gives it)."""
     from app.annotator import annotate_regions
-    from app.commands.simulate import part_miou
+    from app.commands.simulate import open_labeling, part_miou
     from app.editing import EditSession, global_instances
-    from pipeline.detectors import load_detector
     from pipeline.errors import DetectorError
-    from pipeline.project import Project
     from pipeline.region import compute_levels, prototype_probabilities
     from pipeline.scene import prepare, propose
-    from pipeline.store import Store
     from pipeline.superpoints import knn_edges
-    from pipeline.worker import run_job, worker_token
+    from pipeline.worker import run_job
 
-    project = Project.open(folder)
-    project.set_detector(spec)
     parts = scans[0].parts
-    project.set_parts(category, parts)
-    store = Store(project)
-    detector = load_detector(spec)
-    worker = worker_token()
+    store, detector, worker = open_labeling(folder, spec, category, parts)
     scenes = {} if scenes is None else scenes
     scratch = {} if scratch is None else scratch
     rows = []
