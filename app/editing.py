@@ -287,13 +287,16 @@ class EditSession:
     def set_granularity(self, reg: float) -> None:
         """Re-cut the superpoints with another regularization. Labels are per point: this only
         regroups what one plain click selects and never changes a label (a small part that a
-        coarse cut would swallow keeps its points)."""
+        coarse cut would swallow keeps its points). The cut runs outside the session lock (seconds
+        on a large scan): clicks go on meanwhile, and the new superpoints come in as one step."""
+        if abs(reg - self.reg) < 1e-12:
+            return
+        new = self.recut(self.scan, float(reg))
+        if new.labels.shape != (self.scan.n,):
+            raise ScanError(f"{self.scan.source}: re-cut gave {new.labels.shape[0]} labels for {self.scan.n} points")
         with self.lock:
             if abs(reg - self.reg) < 1e-12:
                 return
-            new = self.recut(self.scan, float(reg))
-            if new.labels.shape != (self.scan.n,):
-                raise ScanError(f"{self.scan.source}: re-cut gave {new.labels.shape[0]} labels for {self.scan.n} points")
             empty = np.zeros(0, np.int32)
             self._apply("granularity", empty, empty, empty, superpoints=(self.superpoints, new), reg=(self.reg, float(reg)))
 

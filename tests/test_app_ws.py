@@ -650,6 +650,41 @@ def test_the_granularity_slider_never_changes_a_label(studio):
     c.close()
 
 
+def test_a_slow_granularity_recut_does_not_block_the_tab(studio):
+    """The re-cut runs in its own thread (seconds at 2M points): a click during it goes through,
+    and the new superpoints come in when the cut is done (issue 14)."""
+    import threading
+
+    c = connect(studio)
+    s = session_of(studio, c)
+    view = next(iter(studio.views.values()))
+    started, release, cut = threading.Event(), threading.Event(), s.recut
+
+    def slow(scan, reg):
+        started.set()
+        release.wait(30)
+        return cut(scan, reg)
+
+    s.recut = slow
+    try:
+        count = s.superpoints.count
+        c.set_value("Granularity", 0.2)
+        assert started.wait(10), "the re-cut did not start"
+        c.set_value("Tool", "paint")
+        c.wait(lambda: view.tool == "paint", 5, "paint tool")
+        c.click_button("New instance")
+        _, origin, direction = front_point(c, studio)
+        version = s.version
+        c.click_scene(origin, direction)
+        c.wait(lambda: s.version > version, 10, "the click during the re-cut")
+        assert s.superpoints.count == count and s.reg != 0.2  # the cut is still running
+        assert c.value("Granularity") == 0.2  # the panel's refresh after the click left the slider alone
+    finally:
+        release.set()
+    c.wait(lambda: s.reg == 0.2 and s.superpoints.count < count, 60, "the re-cut")
+    c.close()
+
+
 def test_next_click_names_the_instance_the_click_really_makes_after_an_undo(studio):
     c = connect(studio)
     s = session_of(studio, c)

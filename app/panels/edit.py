@@ -3,6 +3,8 @@ granularity, hide / isolate / show all."""
 
 from __future__ import annotations
 
+import threading
+
 import viser
 
 from app.controller import DEFAULT_REG
@@ -54,16 +56,31 @@ def build(controller, view) -> None:
         finally:
             bar.animated, bar.visible = False, False
 
+    recutting = threading.Lock()  # one re-cut at a time per tab
+    wanted: dict[str, float | None] = {"reg": None}  # the newest slider value not yet cut
+
     def granularity() -> None:
+        """Re-cut in a thread of its own (seconds on a 2M-point scan): the tab's clicks and
+        controls go on meanwhile, and slider moves during a cut collapse to the last one."""
         reg = g["granularity"].value
-        if view.session is None or abs(view.session.reg - reg) < 1e-9:
+        if view.session is None or (wanted["reg"] is None and abs(view.session.reg - reg) < 1e-9):
             return
-        note = view.client.add_notification("Re-cutting superpoints", f"regularization {reg:.2f}", loading=True,
-                                            with_close_button=False)
-        try:
-            controller.granularity(view, reg)
-        finally:
-            note.remove()
+        wanted["reg"] = reg
+        threading.Thread(target=bind(view, recut), name="granularity", daemon=True).start()
+
+    def recut() -> None:
+        with recutting:
+            reg = wanted["reg"]
+            if reg is None:  # an earlier thread has cut the newest value
+                return
+            note = view.client.add_notification("Re-cutting superpoints", f"regularization {reg:.2f}; clicks go on meanwhile",
+                                                loading=True, with_close_button=False)
+            try:
+                controller.granularity(view, reg)
+            finally:
+                note.remove()
+                if wanted["reg"] == reg:
+                    wanted["reg"] = None
 
     g["propose"].on_click(bind(view, propose))
     g["color"].on_update(bind(view, lambda: controller.set_mode(view, g["color"].value)))
@@ -85,7 +102,7 @@ def build(controller, view) -> None:
             return
         g["undo"].disabled = not session.can_undo
         g["redo"].disabled = not session.can_redo
-        if abs(g["granularity"].value - session.reg) > 1e-9:
+        if wanted["reg"] is None and abs(g["granularity"].value - session.reg) > 1e-9:  # not while a re-cut runs
             g["granularity"].value = round(session.reg, 3)
 
     def parts(view) -> None:
