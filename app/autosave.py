@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -18,12 +19,15 @@ class Autosaver:
         self.path = path
         self.delay = delay  # quiet time before writing: a burst of clicks costs one compression
         self._cond = threading.Condition()
-        self._pending: dict[str, np.ndarray] | None = None
+        self._pending: dict[str, np.ndarray] | Callable[[], dict[str, np.ndarray]] | None = None
         self._busy = False
         self._urgent = False
         self._thread: threading.Thread | None = None
 
-    def schedule(self, arrays: dict[str, np.ndarray]) -> None:
+    def schedule(self, arrays: dict[str, np.ndarray] | Callable[[], dict[str, np.ndarray]]) -> None:
+        """Write `arrays` soon; a callable is called in the writer thread when the write starts,
+        so an edit does not pay for copying the state (tens of MB at 2M points), and a burst of
+        edits copies it once."""
         with self._cond:
             self._pending = arrays
             if self._thread is None or not self._thread.is_alive():
@@ -52,7 +56,7 @@ class Autosaver:
                     self._cond.wait(timeout=left)
                 arrays, self._pending, self._busy = self._pending, None, True
             try:
-                atomic_save_npz(self.path, **arrays)
+                atomic_save_npz(self.path, **(arrays() if callable(arrays) else arrays))
             finally:
                 with self._cond:
                     self._busy = False

@@ -400,10 +400,13 @@ class EditSession:
 
     def _changed(self) -> None:
         if self._autosave is not None:
-            with self.lock:
-                self._autosave.schedule(self._state_arrays())
+            self._autosave.schedule(self._locked_state)  # copied in the writer thread, once per burst
         listeners = list(self._listeners)
         self.lock.after_release(lambda: [listener(self) for listener in listeners])
+
+    def _locked_state(self) -> dict[str, np.ndarray]:
+        with self.lock:
+            return self._state_arrays()
 
     def _state_arrays(self) -> dict[str, np.ndarray]:
         return {
