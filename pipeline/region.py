@@ -36,9 +36,10 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import cg, spsolve
+from scipy.spatial import cKDTree
 
 from pipeline.scan import Scan
-from pipeline.superpoints import Superpoints, knn_edges
+from pipeline.superpoints import CUT_POINTS, KNN_WORKERS, Superpoints, knn_edges, sample_of_points, voxel_sample
 
 CONCAVE = 10.0  # a concave crease (parts meet there) weighs this much more than a convex bend
 BEND = 1.0  # affinity falls as exp(-BEND * (1 - cos angle)) across a convex bend
@@ -55,6 +56,12 @@ CG_STEPS = 60  # conjugate-gradient steps of the point-level walker (warm-starte
 RINGS = 6  # point-level refinement reaches this many kNN hops from the atom-level border
 CREASE = 0.05  # point edges below this affinity split a superpoint into atoms
 MIN_ATOM = 5  # smaller pieces of a superpoint are specks, not atoms
+# Scans of more points than this get their region graph and levels on the superpoints' own voxel
+# sample (pipeline.superpoints.voxel_sample): at 2M points the full point graph held ~1.8 GB and a
+# click cost ~200 ms. A click still acts on every point: each point follows the nearest sample of
+# its own superpoint, so borders along superpoints stay exact, the rest fall at the sample spacing.
+SAMPLE_ABOVE = CUT_POINTS
+NEAR_SAMPLES = 8  # a point whose voxel's sample lies in another superpoint looks this far for one of its own
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,9 +72,14 @@ class PointGraph:
     affinity: np.ndarray  # (E,) float64
     degree: np.ndarray  # (N,) float64, summed affinity of each point's edges
     weights: sparse.csr_matrix  # (N, N) symmetric affinities: row slices keep a click's work local
+    sample: np.ndarray | None = None  # (M,) scan indices of the graph's nodes (None: every point is one)
+    node_of: np.ndarray | None = None  # (N,) the node standing for each scan point (its voxel's sample)
+    xyz: np.ndarray | None = None  # (N, 3) the scan's points (a sampled graph's), not copied
+    tree: cKDTree | None = None  # over the sample's points
 
     @property
     def n(self) -> int:
+        """Nodes of the graph (the scan's points, or its sample's)."""
         return len(self.degree)
 
 
@@ -83,14 +95,22 @@ class Level:
     size: np.ndarray  # (S,) float64 points
     volume: np.ndarray  # (S,) float64 summed point degree
     cut_edges: np.ndarray  # (B, 2) int64 point edges between two atoms: where a border can start
+    node: np.ndarray | None = None  # (N,) on a sampled graph: each point's nearest node of its own superpoint
 
     @property
     def count(self) -> int:
         return len(self.size)
 
 
-def point_graph(scan: Scan, k: int = 10) -> PointGraph:
-    """kNN edges and their affinities; computed once per scan."""
+def point_graph(scan: Scan, k: int = 10, max_points: int | None = None) -> PointGraph:
+    """kNN edges and their affinities; computed once per scan. Above `max_points` points
+    (default SAMPLE_ABOVE), the graph of the scan's voxel sample, with the node of every point."""
+    max_points = SAMPLE_ABOVE if max_points is None else max_points
+    if scan.n > max_points:
+        grid = voxel_sample(scan.xyz, max_points)
+        sub = scan.subset(grid.idx)
+        g = point_graph(sub, k, max_points=grid.idx.size)
+        return PointGraph(g.edges, g.affinity, g.degree, g.weights, grid.idx, sample_of_points(grid, scan.xyz), scan.xyz, cKDTree(sub.xyz))
     edges = knn_edges(scan.xyz, k)
     u, v = edges[:, 0], edges[:, 1]
     x, n = scan.xyz.astype(np.float64), scan.normal.astype(np.float64)
@@ -131,7 +151,8 @@ def atoms(graph: PointGraph, labels: np.ndarray, min_size: int = MIN_ATOM) -> np
 
 def level(graph: PointGraph, superpoints: Superpoints) -> Level:
     """Aggregate the point graph onto one superpoint partition, split along inner creases."""
-    labels = atoms(graph, superpoints.labels.astype(np.int64))
+    full = superpoints.labels
+    labels = atoms(graph, (full if graph.sample is None else full[graph.sample]).astype(np.int64))
     s = int(labels.max()) + 1 if labels.size else 0
     a, b = labels[graph.edges[:, 0]], labels[graph.edges[:, 1]]
     cross = a != b
@@ -141,7 +162,23 @@ def level(graph: PointGraph, superpoints: Superpoints) -> Level:
     pairs = np.stack([keys // s, keys % s], axis=1)
     size = np.bincount(labels, minlength=s).astype(np.float64)
     volume = np.bincount(labels, graph.degree, s)
-    return Level(superpoints, labels, pairs, capacity, size, volume, graph.edges[cross])
+    node = None if graph.sample is None else _own_nodes(graph, full)
+    return Level(superpoints, labels, pairs, capacity, size, volume, graph.edges[cross], node)
+
+
+def _own_nodes(graph: PointGraph, labels: np.ndarray) -> np.ndarray:
+    """(N,) each point's node: its voxel's sample, or where that lies in another superpoint the
+    nearest of its NEAR_SAMPLES nearest samples that shares its own (its voxel's when none does)."""
+    node = graph.node_of.copy()
+    at = labels[graph.sample]
+    other = np.flatnonzero(at[node] != labels)
+    if len(other):
+        _, near = graph.tree.query(graph.xyz[other], k=min(NEAR_SAMPLES, graph.n), workers=KNN_WORKERS)
+        near = near.reshape(len(other), -1)
+        own = at[near] == labels[other][:, None]
+        found = own.any(axis=1)
+        node[other[found]] = near[found, own[found].argmax(axis=1)]
+    return node
 
 
 def region(
@@ -158,7 +195,50 @@ def region(
     method: str = METHOD,
     refine: bool = True,
 ) -> tuple[np.ndarray, float]:
-    """(mask (N,) bool, size price): the region of the instance seeded by `positive` point indices.
+    """(mask (N,) bool over the scan's points, size price): `_region` on the graph's nodes. On a
+    sampled graph (a large scan) each seed goes to the node that shares its superpoints in the
+    most levels, the per-point inputs are read at the nodes, and every point takes the side of its
+    nearest node of its own superpoint in the level the click used (Level.node)."""
+    if graph.sample is None:
+        return _region(graph, levels, positive, negative, base, other, logodds, price, removed, grow_only, method, refine)[:2]
+    at = graph.sample
+    pick = lambda a: None if a is None else np.asarray(a)[at]  # noqa: E731
+    inside, price, chosen = _region(
+        graph, levels, _seed_nodes(graph, levels, positive), _seed_nodes(graph, levels, negative),
+        pick(base), pick(other), pick(logodds), price, pick(removed), grow_only, method, refine,
+    )
+    return inside[chosen.node], price
+
+
+def _seed_nodes(graph: PointGraph, levels: list[Level], points) -> np.ndarray:
+    """The node of each clicked point: of its own-superpoint nodes in the levels (Level.node),
+    the one in the same superpoint as the point in the most levels (the finest level first on a tie)."""
+    points = np.asarray(points, np.int64)
+    if not len(points):
+        return points
+    cand = np.stack([lv.node[points] for lv in levels[::-1]], axis=1)  # (P, L) finest first
+    agree = np.zeros(cand.shape, np.int64)
+    for lv in levels:
+        labels = lv.superpoints.labels
+        agree += labels[graph.sample[cand]] == labels[points][:, None]
+    return cand[np.arange(len(points)), agree.argmax(axis=1)]
+
+
+def _region(
+    graph: PointGraph,
+    levels: list[Level],
+    positive: np.ndarray,
+    negative: np.ndarray = np.zeros(0, np.int64),
+    base: np.ndarray | None = None,
+    other: np.ndarray | None = None,
+    logodds: np.ndarray | None = None,
+    price: float | None = None,
+    removed: np.ndarray | None = None,
+    grow_only: bool = False,
+    method: str = METHOD,
+    refine: bool = True,
+) -> tuple[np.ndarray, float, Level]:
+    """(mask (N,) bool, size price, the level used): the region of the instance seeded by `positive` point indices.
 
     `negative` point indices stay out; `base` (N,) bool points the instance held before its clicks,
     `other` (N,) bool points of other instances, `logodds` (N,) a detector's log(p / (1 - p)) for
@@ -171,7 +251,7 @@ def region(
     positive = np.asarray(positive, np.int64)
     negative = np.asarray(negative, np.int64)
     if not len(positive) and (base is None or not base.any()):
-        return np.zeros(graph.n, bool), 0.0 if price is None else price
+        return np.zeros(graph.n, bool), 0.0 if price is None else price, levels[0]
     chosen = _fitting_level(levels, positive, negative, other, removed)
     lab = chosen.labels
     grow, keep = _unaries(chosen, lab, chosen.count, base, other, logodds, removed)
@@ -187,7 +267,7 @@ def region(
     mask = inside[lab]
     if refine:
         mask = refine_points(graph, chosen, inside, mask, positive, negative)
-    return mask, float(price)
+    return mask, float(price), chosen
 
 
 def negative_region(graph: PointGraph, levels: list[Level], negative: np.ndarray, positive: np.ndarray) -> np.ndarray:

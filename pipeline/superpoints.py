@@ -151,6 +151,13 @@ def compute_superpoints(
     return Superpoints(order, _sorted_pairs(rank[adjacency(sub_labels, sub_edges)], int(order.max()) + 1))
 
 
+def sample_of_points(grid: VoxelSample, xyz: np.ndarray) -> np.ndarray:
+    """(N,) int64 the sample standing for each point: its voxel's (the nearest sample off a grid)."""
+    if grid.voxel is not None:
+        return grid.voxel
+    return cKDTree(xyz[grid.idx]).query(xyz, k=1, workers=KNN_WORKERS)[1].astype(np.int64)
+
+
 def cut(
     xyz: np.ndarray,
     features: np.ndarray,
