@@ -241,7 +241,7 @@ NORMAL_NAMES = ("nx", "ny", "nz")
 INS_NAMES = ("ins", "instance", "instance_seg")
 
 
-def load_ply(path: Path, point_limit: int = DEFAULT_POINT_LIMIT) -> Scan:
+def load_ply(path: Path, point_limit: int = DEFAULT_POINT_LIMIT, dense_mesh: bool = False) -> Scan:
     """A PLY point cloud (ascii or binary, any scalar types, colors, normals, sem/ins labels);
     a PLY with faces and no per-vertex labels is a mesh and becomes a virtual scan."""
     head = _ply_head(path)
@@ -249,7 +249,7 @@ def load_ply(path: Path, point_limit: int = DEFAULT_POINT_LIMIT) -> Scan:
     face = header.element("face")
     vertex = header.element("vertex")
     if face is not None and face.count > 0 and vertex is not None and not any(vertex.has(n) for n in SEM_NAMES):
-        return _load_mesh(path, point_limit)
+        return _load_mesh(path, point_limit, dense_mesh)
     header, v = read_ply_vertices(path, head)
     xyz = _field(v, ("x", "y", "z"))
     if xyz is None:
@@ -661,16 +661,16 @@ def load_partnete(folder: Path, point_limit: int = DEFAULT_POINT_LIMIT) -> Scan:
                      source=folder, point_limit=point_limit)
 
 
-def _load_mesh(path: Path, point_limit: int) -> Scan:
+def _load_mesh(path: Path, point_limit: int, dense_mesh: bool = False) -> Scan:
     from pipeline.mesh_scan import load_mesh
 
-    return load_mesh(path, point_limit)
+    return load_mesh(path, point_limit, points=None, size=None) if dense_mesh else load_mesh(path, point_limit)
 
 
-def _load_partnet_mobility(folder: Path, point_limit: int) -> Scan:
+def _load_partnet_mobility(folder: Path, point_limit: int, dense_mesh: bool = False) -> Scan:
     from pipeline.partnet_mobility import load_partnet_mobility
 
-    return load_partnet_mobility(folder, point_limit)
+    return load_partnet_mobility(folder, point_limit, points=None, size=None) if dense_mesh else load_partnet_mobility(folder, point_limit)
 
 
 def folder_kind(folder: Path) -> str | None:
@@ -701,16 +701,20 @@ def _one_line(exc: BaseException, limit: int = 160) -> str:
 
 
 def load_scan(path: str | Path, point_limit: int = DEFAULT_POINT_LIMIT, display_name: str | None = None,
-              up: str = "y") -> Scan:
+              up: str = "y", dense_mesh: bool = False) -> Scan:
     """Any supported scan file or shape folder as a Scan, turned so that the file's `up` axis
     (pipeline.orientation.UP_AXES) becomes +y; bad input raises ScanError (one line).
+
+    A mesh (or PartNet-Mobility shape) becomes a virtual scan of pipeline.mesh_scan.FUSED_POINTS
+    points; with `dense_mesh`, of `point_limit` points, its views rendered large enough for them
+    (`partslip import --point-limit`: 1M-point scans of a mesh, issue 14).
 
     `display_name` (e.g. the browser's name of an uploaded temporary file) replaces the path in
     every message, so the user reads the name of their own file; scan.source stays the path."""
     path = Path(path)
     with renamed_errors(path, display_name), np.errstate(all="ignore"):  # bad numbers get our message, not numpy's warnings
         rotation = up_rotation(up)
-        return reorient(_load_scan(path, point_limit), rotation)
+        return reorient(_load_scan(path, point_limit, dense_mesh), rotation)
 
 
 @contextmanager
@@ -726,7 +730,7 @@ def renamed_errors(path: str | Path, display_name: str | None):
         raise type(exc)(str(exc).replace(str(path), display_name).replace(folder, "")) from None
 
 
-def _load_scan(path: Path, point_limit: int) -> Scan:
+def _load_scan(path: Path, point_limit: int, dense_mesh: bool = False) -> Scan:
     path = Path(path)
     if point_limit < 1:
         raise ScanError(f"{path}: point limit {point_limit} must be at least 1")
@@ -745,6 +749,8 @@ def _load_scan(path: Path, point_limit: int) -> Scan:
             raise ScanError(f"{path}: the file is empty (0 bytes)")
         loader, what = LOADERS[suffix], f"a {suffix[1:].upper()} file"
     try:
+        if dense_mesh and loader in (load_ply, _load_mesh, _load_partnet_mobility):
+            return loader(path, point_limit, dense_mesh=True)
         return loader(path, point_limit)
     except (PartslipError, ImportError):  # an ImportError is a broken install, not a bad file
         raise

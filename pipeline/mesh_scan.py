@@ -238,6 +238,16 @@ def virtual_scan(soup: MeshSoup, size: int = 512, points: int | None = None, see
     return VirtualScan(xyz, _shade(soup, face, bary), normal.astype(np.float32), face, fused)
 
 
+MAX_VIEW_SIZE = 4096  # pixels: 6 views of 4096^2 rays is about 100M rays, the most a dense import casts
+
+
+def view_size(points: int) -> int:
+    """Pixel size of the six views whose fused cloud should hold `points` points: 512 px views
+    fuse to about 0.25-0.4M points of a shape (1024 px to 1.2-1.8M), so the side grows as the
+    square root, in steps of 128 px."""
+    return int(min(MAX_VIEW_SIZE, max(512, np.ceil(512 * np.sqrt(points / 250_000) / 128) * 128)))
+
+
 def mesh_to_scan(
     soup: MeshSoup,
     group_sem: np.ndarray | None = None,
@@ -247,17 +257,23 @@ def mesh_to_scan(
     source: str | Path = "",
     point_limit: int = DEFAULT_POINT_LIMIT,
     points: int | None = FUSED_POINTS,
-    size: int = 512,
+    size: int | None = 512,
     seed: int = 0,
 ) -> Scan:
     """A virtual scan of `soup`; per-piece labels (`group_sem/ins[group]`) are carried to the points.
 
     `points` subsamples the fused cloud at random (None keeps every fused point); `point_limit`
-    is the usual scan limit applied after that.
+    is the usual scan limit applied after that. `size` None: views of `view_size(point_limit)`
+    pixels, larger (x1.5 each time, up to MAX_VIEW_SIZE) while they fuse to fewer points than that.
     """
     if soup.n_faces == 0:
         raise ScanError(f"{source}: the mesh has no faces; load it as a point cloud instead")
-    scan = virtual_scan(soup, size=size, points=points, seed=seed)
+    want = points if points is not None else point_limit
+    side = size or view_size(want)
+    scan = virtual_scan(soup, size=side, points=points, seed=seed)
+    while size is None and 0 < scan.fused < want and side < MAX_VIEW_SIZE:
+        side = min(MAX_VIEW_SIZE, int(np.ceil(side * 1.5 / 128)) * 128)
+        scan = virtual_scan(soup, size=side, points=points, seed=seed)
     if len(scan.xyz) == 0:
         raise ScanError(f"{source}: the virtual cameras saw no surface (degenerate mesh); check the file")
     sem = ins = None
@@ -270,7 +286,7 @@ def mesh_to_scan(
     return replace(result, notices=(notice,) + result.notices)
 
 
-def load_mesh(path: str | Path, point_limit: int = DEFAULT_POINT_LIMIT, points: int | None = FUSED_POINTS, size: int = 512) -> Scan:
+def load_mesh(path: str | Path, point_limit: int = DEFAULT_POINT_LIMIT, points: int | None = FUSED_POINTS, size: int | None = 512) -> Scan:
     """An .obj/.glb/.gltf/.stl/.ply/.off mesh as a virtual scan (no labels)."""
     path = Path(path)
     if path.suffix.lower() not in MESH_EXTENSIONS:

@@ -150,8 +150,10 @@ def part_leaves(tree: list[dict], category: str, parts: tuple[str, ...], links: 
     return leaves
 
 
-def load_partnet_mobility(folder: str | Path, point_limit: int = DEFAULT_POINT_LIMIT, points: int | None = FUSED_POINTS) -> Scan:
-    """A PartNet-Mobility folder as a labeled virtual scan (sem/ins over the category's parts)."""
+def load_partnet_mobility(folder: str | Path, point_limit: int = DEFAULT_POINT_LIMIT, points: int | None = FUSED_POINTS,
+                          size: int | None = 512) -> Scan:
+    """A PartNet-Mobility folder as a labeled virtual scan (sem/ins over the category's parts);
+    `points`, `size`: pipeline.mesh_scan.mesh_to_scan's (size None: views as large as the limit needs)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise ScanError(f"{folder}: not a folder; a PartNet-Mobility shape is a folder with result.json and textured_objs/")
@@ -183,4 +185,4 @@ def load_partnet_mobility(folder: str | Path, point_limit: int = DEFAULT_POINT_L
     if labeled.any():
         group_ins[labeled] = np.unique(keys[labeled], axis=0, return_inverse=True)[1].ravel()
     return mesh_to_scan(soup_from_meshes(meshes, groups), group_sem, group_ins, parts, category, folder,
-                        point_limit=point_limit, points=points)
+                        point_limit=point_limit, points=points, size=size)

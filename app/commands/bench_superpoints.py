@@ -5,7 +5,8 @@ their own: the ceiling superpoint voting can reach. Issue 3 asks for at least 0.
 ../shared/data/fused.
 
 `--dense N` reads a folder of PartNet-Mobility shapes (../shared/data/raw) instead and makes a
-dense virtual scan of each at N points (issue 14: purity on 1M-point scans no lower than on the
+dense virtual scan of each at N points, as `partslip import --point-limit N` makes it (issue 14:
+purity on 1M-point scans no lower than on the
 same shapes at 50k, whose fused 50k scans are scored beside them when ../fused has them).
 """
 
@@ -17,7 +18,6 @@ import time
 from pathlib import Path
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "fused"
-DENSE_SIZE = 1024  # view size of the dense virtual scans: 6 views of 1024^2 fuse to 1.2-1.8M points
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -113,20 +113,16 @@ def raw_shapes(raw: Path, limit: int = 0) -> list[Path]:
 
 
 def dense_scan(folder: Path, points: int, cache: Path | None):
-    """A labeled virtual scan of `points` points of a PartNet-Mobility shape (cached as NPZ)."""
-    from functools import partial
-    from unittest import mock
-
-    import pipeline.partnet_mobility as pm
+    """A labeled virtual scan of `points` points of a PartNet-Mobility shape (cached as NPZ):
+    what `partslip import FOLDER --out F --point-limit POINTS` writes."""
     from pipeline.evaluate import load_labeled
     from pipeline.export import export_npz
+    from pipeline.formats import load_scan
 
     path = cache / f"{folder.parent.name}_{folder.name}_{points}.npz" if cache else None
     if path is not None and path.exists():
         return load_labeled(path)
-    # load_partnet_mobility has no view-size parameter; 512 px views fuse to only ~0.4M points
-    with mock.patch.object(pm, "mesh_to_scan", partial(pm.mesh_to_scan, size=DENSE_SIZE)):
-        scan = pm.load_partnet_mobility(folder, point_limit=points, points=None)
+    scan = load_scan(folder, point_limit=points, dense_mesh=True)
     if path is not None:
         export_npz(scan, path)
     return scan
