@@ -16,6 +16,7 @@ import numpy as np
 
 from app.autosave import Autosaver
 from app.session_lock import SessionLock
+from app.tally import InstanceTally
 from app.labels import _components, _members, global_instances, majority_labels  # noqa: F401 (re-exported)
 from pipeline.errors import ScanError
 from pipeline.scan import Scan
@@ -95,6 +96,7 @@ class EditSession:
         self._regions = RegionCache()
         if labels is not None and labels[0] is not None:
             self.sem, self.ins = global_instances(labels[0], labels[1])
+        self._tally = InstanceTally(self.sem, self.ins)  # points and part per instance (app/tally.py)
         self.version = 0  # bumps on every change, so views know when to recolor
         self.last_change: Change | None = None  # what the newest version changed (incremental recolor)
         self._undo: list[Change] = []
@@ -128,7 +130,7 @@ class EditSession:
         """The instance the next click adds to: `active` while it has points, else the id a new
         instance gets (so "next click: instance N" stays true after an undo)."""
         with self.lock:
-            if active is not None and active >= 0 and (self.ins == active).any():
+            if active is not None and active >= 0 and self._tally.has(active):
                 return int(active)
             return self._new_instance()
 
@@ -140,13 +142,7 @@ class EditSession:
     def instances(self) -> dict[int, int]:
         """instance id -> part index, for every instance with points."""
         with self.lock:
-            labeled = self.ins >= 0
-            if not labeled.any():
-                return {}
-            part = np.full(int(self.ins.max()) + 1, -1, np.int64)
-            part[self.ins[labeled]] = self.sem[labeled]
-            used = np.bincount(self.ins[labeled], minlength=len(part)) > 0
-            return {int(i): int(part[i]) for i in np.flatnonzero(used)}
+            return self._tally.instances()
 
     def segmentation(self) -> Segmentation:
         """Labels with instance ids compacted to 0..I-1 (what the store and exports take)."""
@@ -184,8 +180,7 @@ class EditSession:
         with self.lock:
             idx = self.points_of(superpoint_ids)
             instance = self.next_instance(instance)
-            owner = self.sem[self.ins == instance]
-            if len(owner) and owner[0] != part:
+            if self._tally.has(instance) and self._tally.part[instance] != part:
                 instance = self._new_instance()  # it belongs to another part
             self._apply("assign", idx, np.full(len(idx), part, np.int32), np.full(len(idx), instance, np.int32))
             return int(instance)
@@ -350,7 +345,7 @@ class EditSession:
             raise ValueError(f"part index {part} outside the {len(self.parts)} parts {self.parts}")
 
     def _new_instance(self) -> int:
-        return int(self.ins.max(initial=-1)) + 1
+        return self._tally.next_id()
 
     def _apply(self, name, idx, sem_new, ins_new, parts=None, superpoints=None, reg=None, seeds=None) -> None:
         """Record and make one change. A proposal leaves its labels unconfirmed, every other label
@@ -382,8 +377,10 @@ class EditSession:
     def _put(self, change: Change, forward: bool) -> None:
         k = 1 if forward else 0
         sem, ins = change.after if forward else change.before
+        old_ins = self.ins[change.idx]
         self.sem[change.idx] = sem
         self.ins[change.idx] = ins
+        self._tally.update(change.idx, old_ins, self.sem, self.ins)
         if change.confirmed is not None:
             self.confirmed[change.idx] = change.confirmed[k]
         if change.seeds is not None:
@@ -436,6 +433,7 @@ class EditSession:
         except (OSError, KeyError, ValueError) as exc:
             raise ScanError(f"{path}: the autosave cannot be read ({exc}); delete it to start over") from exc
         self._sp_index = _members(self.superpoints.labels)
+        self._tally.reset(self.sem, self.ins)
 
 
 from app.registry import SessionRegistry  # noqa: E402,F401 (re-exported: the app and tests import it from here)
