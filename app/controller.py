@@ -40,6 +40,7 @@ from app.state import ClientView, ScanInfo
 from app.orienting import OrientActions
 from app.reviewing import ReviewActions
 from app.tools import ToolActions
+from pipeline.apart import superpoints_apart
 from pipeline.errors import PartslipError, ScanError
 from pipeline.preparation import Preparation
 from pipeline.project import Project
@@ -71,6 +72,9 @@ class Controller(ToolActions, ReviewActions, OrientActions):
             prep.wait(timeout=60)  # a thread killed inside torch at exit aborts the process
         if self._store_handle is not None:
             self._store_handle.close()
+        from pipeline.apart import shutdown
+
+        shutdown()  # the cut worker process, if a large scan started one
 
     def add_view(self, client_id: int, client: object) -> ClientView:
         view = ClientView(client)
@@ -136,6 +140,7 @@ class Controller(ToolActions, ReviewActions, OrientActions):
             reg=DEFAULT_REG,
             autosave_path=self.project.autosave_dir / f"{key}.npz",
             labels=(scan.sem, scan.ins) if scan.labeled else None,
+            recut=superpoints_apart,  # a large scan's re-cuts and levels: cut pursuit holds the GIL (pipeline.apart)
         )
         session.on_change(lambda s, key=key: self.session_changed(key))
         threading.Thread(target=session.prepare_regions, name=f"region levels {key}", daemon=True).start()

@@ -304,7 +304,7 @@ class EditSession:
     def prepare_regions(self) -> None:
         """Compute the region levels and graphs (seconds on a large scan): run in a background
         thread once the scan is on screen; region clicks before it ends use the current cut."""
-        levels = compute_levels(self.scan, known={round(self.reg, 6): self.superpoints})
+        levels = compute_levels(self.scan, known={round(self.reg, 6): self.superpoints}, cut=self.recut)
         self._regions.get(self.scan, levels)
         self.set_levels(levels)
 

@@ -448,13 +448,15 @@ def part_logodds(probabilities: np.ndarray, part: int, eps: float = 1e-3) -> np.
 LEVEL_REGS = (0.2, 0.05, 0.015)  # granularities computed per scan for region clicks, coarse to fine
 
 
-def compute_levels(scan: Scan, regs: tuple[float, ...] = LEVEL_REGS, known: dict | None = None) -> list[Superpoints]:
+def compute_levels(scan: Scan, regs: tuple[float, ...] = LEVEL_REGS, known: dict | None = None, cut=None) -> list[Superpoints]:
     """Superpoints at a few granularities, coarse to fine: once per scan, in the background.
-    `known` {reg: Superpoints} are reused (the scene's own cut)."""
+    `known` {reg: Superpoints} are reused (the scene's own cut); `cut(scan, reg)` makes the others
+    (default compute_superpoints; the app's sessions cut large scans apart: pipeline.apart)."""
     from pipeline.superpoints import compute_superpoints
 
     known = known or {}
-    return [known[r] if r in known else compute_superpoints(scan, reg=r) for r in sorted(regs, reverse=True)]
+    cut = cut or (lambda s, r: compute_superpoints(s, reg=r))
+    return [known[r] if r in known else cut(scan, r) for r in sorted(regs, reverse=True)]
 
 
 class RegionCache:

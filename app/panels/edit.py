@@ -58,6 +58,7 @@ def build(controller, view) -> None:
 
     recutting = threading.Lock()  # one re-cut at a time per tab
     wanted: dict[str, float | None] = {"reg": None}  # the newest slider value not yet cut
+    shown = {"reg": DEFAULT_REG}  # the granularity the slider shows: a refresh moves it only when the session's changed
 
     def granularity() -> None:
         """Re-cut in a thread of its own (seconds on a 2M-point scan): the tab's clicks and
@@ -76,6 +77,7 @@ def build(controller, view) -> None:
             note = view.client.add_notification("Re-cutting superpoints", f"regularization {reg:.2f}; clicks go on meanwhile",
                                                 loading=True, with_close_button=False)
             try:
+                shown["reg"] = reg
                 controller.granularity(view, reg)
             finally:
                 note.remove()
@@ -102,7 +104,9 @@ def build(controller, view) -> None:
             return
         g["undo"].disabled = not session.can_undo
         g["redo"].disabled = not session.can_redo
-        if wanted["reg"] is None and abs(g["granularity"].value - session.reg) > 1e-9:  # not while a re-cut runs
+        # an undo, another tab or a loaded scan moved the granularity; never a slider move still being handled
+        if wanted["reg"] is None and abs(shown["reg"] - session.reg) > 1e-9:
+            shown["reg"] = session.reg
             g["granularity"].value = round(session.reg, 3)
 
     def parts(view) -> None:
