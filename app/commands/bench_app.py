@@ -28,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clicks", type=int, default=30, help="clicks to time (median reported; at least 20)")
     parser.add_argument("--loads", type=int, default=5, help="cold loads to time (median reported)")
     parser.add_argument("--json", dest="json_path", default=None,
-                        help="write {points, drawn, click_to_recolor_ms, click_cpu_ms, region_click_ms, region_click_cpu_ms, load_ms, load_cpu_ms, first_load_ms, superpoints_s, prepare_s, peak_rss_mb}")
+                        help="write {points, drawn, click_to_recolor_ms, click_cpu_ms, region_click_ms, region_click_cpu_ms, load_ms, load_cpu_ms, first_load_ms, superpoints_s, prepare_s, peak_rss_mb, cut_worker_peak_mb}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -106,6 +106,9 @@ def run(args: argparse.Namespace) -> int:
                 client.wait(lambda: "/scan" in client.scene and len(client.points()) == view.draw.m, 60, "the scan")
                 load_rt.append(1000 * (time.perf_counter() - t))
             client.close()
+            from pipeline.apart import worker_peak_mb
+
+            worker_mb = worker_peak_mb()  # the cut worker process (region levels of a large scan), before stop ends it
         finally:
             studio.stop()
 
@@ -121,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
         "superpoints_s": round(superpoints_s, 2),
         "prepare_s": round(prepare_s, 2),
         "peak_rss_mb": round(peak_mb),
+        "cut_worker_peak_mb": None if worker_mb is None else round(worker_mb),
         "region_click_ms": round(statistics.median(region_ms), 2),
         "region_click_cpu_ms": round(statistics.median(studio.region_cpu_ms), 2),
     }
@@ -134,7 +138,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"load -> scan queued         median {result['load_ms']:.0f} ms over {len(load_ms)} cold loads, "
           f"{result['load_cpu_ms']:.0f} ms cpu (target <= {load_target})")
     print(f"load round trip (client)    median {statistics.median(load_rt):.0f} ms")
-    print(f"peak memory                 {peak_mb:.0f} MB (target <= 3000 at 2M points)")
+    both = peak_mb + (worker_mb or 0.0)
+    print(f"peak memory                 {peak_mb:.0f} MB app + {worker_mb or 0:.0f} MB cut worker process = {both:.0f} MB at most"
+          " (target <= 3000 at 2M points)")
     if args.json_path:
         atomic_write_bytes(args.json_path, (json.dumps(result, indent=1) + "\n").encode())
     return 0
