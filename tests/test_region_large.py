@@ -68,3 +68,17 @@ def test_every_point_follows_a_node_of_its_own_superpoint(big, monkeypatch):
     got = rg.region(graph, [lv], seed)[0]
     assert np.array_equal(got, got[graph.sample][lv.node])
     assert iou(got, box == 1) > 0.95
+
+
+def test_bench_region_rows_agree_where_both_graphs_are_one(tmp_path):
+    """`partslip bench region` at or under SAMPLE_ABOVE points: the full and the sampled graph are
+    the same code path, so every row must agree (clicks and IoUs)."""
+    import json
+
+    from app.cli import main
+
+    out = tmp_path / "region.json"
+    assert main(["bench", "region", "--points", "2000", "--shapes", "1", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    full, sampled = (next(r for r in rows if r["graph"] == g) for g in ("full", "sampled"))
+    assert {k: full[k] for k in ("clicks", "iou1", "final_iou")} == {k: sampled[k] for k in ("clicks", "iou1", "final_iou")}

@@ -1,4 +1,4 @@
-"""Measure speed: `partslip bench load|pipeline|detect|store|app|superpoints|orientation|label` prints measured numbers."""
+"""Measure speed: `partslip bench load|pipeline|detect|store|app|superpoints|orientation|label|region` prints measured numbers."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ TARGETS = {
     "app": "server-side click-to-recolor and load latency",
     "orientation": "prototype proposal of a z-up chair, lying vs turned upright (Up axis z)",
     "label": "partslip label scans per minute: local 1 and 2 workers, ray 2 workers",
+    "region": "region-click quality and CPU, the full point graph vs a large scan's voxel-sample graph",
 }
 
 
