@@ -28,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clicks", type=int, default=30, help="clicks to time (median reported; at least 20)")
     parser.add_argument("--loads", type=int, default=5, help="cold loads to time (median reported)")
     parser.add_argument("--json", dest="json_path", default=None,
-                        help="write {points, drawn, click_to_recolor_ms, click_cpu_ms, region_click_ms, region_click_cpu_ms, load_ms, load_cpu_ms, first_load_ms, superpoints_s, prepare_s, peak_rss_mb, cut_worker_peak_mb}")
+                        help="write {points, drawn, click_to_recolor_ms, click_cpu_ms, region_click_ms, region_click_cpu_ms, load_ms, load_cpu_ms, first_load_ms, superpoints_s, prepare_s, prepare_stall_ms, peak_rss_mb, cut_worker_peak_mb}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -52,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"made a {args.points:,}-point chair in {time.perf_counter() - t0:.1f} s (in a child process)")
 
         studio = TimedStudio(folder, port=0, start_worker=False).start()
+        probe = _StallProbe()
         try:
             t0 = time.perf_counter()
             client = ViserClient(studio.port)
@@ -63,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
             superpoints_s = time.perf_counter() - t0
             studio.preparation(view.key).wait(600)
             prepare_s = time.perf_counter() - t0
+            stall_ms = probe.stop()  # the server's other threads while the scan prepared
             scan = view.info.scan
             print(f"first load: scan queued {first_load_ms:.0f} ms after the tab's load began; superpoints ready "
                   f"{superpoints_s:.1f} s, views too {prepare_s:.1f} s after connecting (in the background)")
@@ -110,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
 
             worker_mb = worker_peak_mb()  # the cut worker process (region levels of a large scan), before stop ends it
         finally:
+            probe.stop()
             studio.stop()
 
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -123,6 +126,7 @@ def run(args: argparse.Namespace) -> int:
         "first_load_ms": round(first_load_ms, 1),
         "superpoints_s": round(superpoints_s, 2),
         "prepare_s": round(prepare_s, 2),
+        "prepare_stall_ms": round(stall_ms, 1),
         "peak_rss_mb": round(peak_mb),
         "cut_worker_peak_mb": None if worker_mb is None else round(worker_mb),
         "region_click_ms": round(statistics.median(region_ms), 2),
@@ -130,6 +134,8 @@ def run(args: argparse.Namespace) -> int:
     }
     load_target = 2000 if scan.n >= 1_000_000 else 1000
     print(f"points                      {scan.n:,} ({view.draw.m:,} drawn)")
+    print(f"stall while preparing       {result['prepare_stall_ms']:.0f} ms: the longest a 5 ms sleep in another thread of the"
+          " server overslept between connect and the end of preparation (the GIL, and the shared machine's cores)")
     print(f"click -> recolor queued     median {result['click_to_recolor_ms']:.1f} ms over {len(timed)} clicks, "
           f"{result['click_cpu_ms']:.1f} ms cpu of the handler's thread (target <= 30)")
     print(f"click round trip (client)   median {statistics.median(round_trips):.1f} ms")
@@ -177,6 +183,29 @@ def _region_clicks(client, studio, view, rays) -> list[float]:
         client.click_scene(origin, direction, modifier="cmd/ctrl" if k % 2 else None)
         client.wait(lambda: len(studio.click_ms) > before, 300, "the region click")
     return [ms for ms, changed in zip(studio.click_ms[start:], studio.click_changed[start:]) if changed]
+
+
+class _StallProbe:
+    """A thread of the server process that sleeps 5 ms in a loop and keeps its longest oversleep:
+    how long the server's event loop could not run (e.g. a cut holding the GIL) while it ran."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.worst_ms, self._stop = 0.0, threading.Event()
+        self._thread = threading.Thread(target=self._run, name="stall probe", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            t = time.perf_counter()
+            time.sleep(0.005)
+            self.worst_ms = max(self.worst_ms, 1000 * (time.perf_counter() - t) - 5.0)
+
+    def stop(self) -> float:
+        self._stop.set()
+        self._thread.join()
+        return self.worst_ms
 
 
 def _timed_studio():
