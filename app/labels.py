@@ -15,8 +15,11 @@ def global_instances(sem: np.ndarray, ins: np.ndarray | None) -> tuple[np.ndarra
     labeled = sem >= 0
     out = np.full(sem.shape, -1, np.int32)
     if labeled.any():
-        _, ids = np.unique(np.stack([sem[labeled], ins[labeled]], 1), axis=0, return_inverse=True)
-        out[labeled] = ids.ravel()
+        # ids in (sem, ins) order, as np.unique(axis=0) of the pairs gave, from one int64 key per
+        # point: the row-wise unique sorted 2M structured rows holding the GIL (~5 s server stall)
+        key = sem[labeled].astype(np.int64) * 2**32 + (ins[labeled].astype(np.int64) + 2**31)
+        _, ids = np.unique(key, return_inverse=True)
+        out[labeled] = ids
     sem[~labeled] = -1
     return sem, out
 

@@ -6,6 +6,11 @@ tab's clicks for that long (measured: a 5 ms sleep loop woke 12 s late during on
 machine). The granularity slider and the region levels of a large scan therefore cut in one
 spawned worker process (started on first use, reused, closed by `shutdown`); small scans cut in
 the calling thread (milliseconds). Same function, same arguments: the same partition.
+
+A scan's first cut (pipeline.preparation) sends only cut pursuit there (`prepare_superpoints`:
+`cut_apart` on the 100k-point voxel sample): the sampling and the assignment of every point stay
+in the preparation's thread (numpy and the kd-tree queries release the GIL), so its progress bar
+keeps its stages and the worker never holds the whole scan for it.
 """
 
 from __future__ import annotations
@@ -18,6 +23,10 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 from pipeline.scan import Scan
+from typing import Callable
+
+import numpy as np
+
 from pipeline.superpoints import CUT_POINTS, Superpoints, compute_superpoints
 
 APART_ABOVE = CUT_POINTS  # scans of more points cut in the worker process
@@ -35,6 +44,27 @@ def superpoints_apart(scan: Scan, reg: float) -> Superpoints:
         return _worker().submit(compute_superpoints, scan, reg).result()
     except (OSError, RuntimeError, BrokenProcessPool):  # no worker process here: cut in this thread
         return compute_superpoints(scan, reg=reg)
+
+
+def prepare_superpoints(scan: Scan, reg: float, progress: Callable[[float, str], None] | None = None) -> Superpoints:
+    """compute_superpoints(scan, reg, progress=progress), with its cut pursuit in the worker process
+    for a large scan: the same partition (tests/test_apart.py)."""
+    return compute_superpoints(scan, reg=reg, progress=progress, cut_with=cut_apart if scan.n > APART_ABOVE else None)
+
+
+def cut_apart(*args) -> tuple[np.ndarray, np.ndarray]:
+    """pipeline.superpoints.cut(*args) in the worker process (in this thread where none can start)."""
+    try:
+        return _worker().submit(_cut, *args).result()
+    except (OSError, RuntimeError, BrokenProcessPool):  # no worker process here: cut in this thread
+        return _cut(*args)
+
+
+def _cut(*args) -> tuple[np.ndarray, np.ndarray]:
+    """superpoints.cut, looked up when called (what the worker process unpickles is this function)."""
+    from pipeline import superpoints
+
+    return superpoints.cut(*args)
 
 
 def _worker() -> ProcessPoolExecutor:

@@ -80,14 +80,14 @@ class Preparation:
             self._progress(fraction, text)
 
     def _run(self) -> None:
-        from pipeline.superpoints import compute_superpoints
+        from pipeline.apart import prepare_superpoints
         from pipeline.views import render_views
 
         try:
             share = SUPERPOINT_SHARE if self._want_views else 1.0
-            self._superpoints = compute_superpoints(
-                self.scan, reg=self._reg, progress=lambda f, t: self._report(share * f, t)
-            )
+            # cut pursuit of a large scan in the cut worker process: it holds the GIL (~1.5 s CPU
+            # at 2M points), which froze the server's clicks and websocket while a scan prepared
+            self._superpoints = prepare_superpoints(self.scan, self._reg, progress=lambda f, t: self._report(share * f, t))
             self._sp_ready.set()
             if self._want_views:
                 self._report(share, f"rendering {len(self._angles)} views")

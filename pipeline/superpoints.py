@@ -103,15 +103,19 @@ def compute_superpoints(
     position_weight: float = POSITION_WEIGHT,
     max_points: int = CUT_POINTS,
     progress: Callable[[float, str], None] | None = None,
+    cut_with: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> Superpoints:
     """PartSLIP superpoints (official settings plus the position term): deterministic for a scan.
 
     Scans of more than `max_points` points are cut on a voxel subsample of about that many points
     and every point then joins the best-fitting superpoint among its nearest sampled points
     (`assign_to_samples`), so the cost grows linearly with the scan instead of as N^1.5.
-    `progress(fraction, text)` hears of each stage (the app's progress bar).
+    `progress(fraction, text)` hears of each stage (the app's progress bar). `cut_with` runs
+    `cut` (same arguments, same result; default: `cut` itself; the app's preparation passes
+    pipeline.apart.cut_apart, which runs it in the cut worker process: cut pursuit holds the GIL).
     """
     report = progress or (lambda fraction, text: None)
+    cut_with = cut_with or cut
     n = scan.n
     if n == 0:
         return Superpoints(np.zeros(0, np.int32), np.zeros((0, 2), np.int32))
@@ -119,7 +123,7 @@ def compute_superpoints(
     values = np.hstack([features, position_weight * scan.xyz]) if position_weight else features
     if n <= max_points:
         report(0.0, f"superpoints of {n:,} points")
-        labels, edges = cut(scan.xyz, features, values, reg, k, min_size)
+        labels, edges = cut_with(scan.xyz, features, values, reg, k, min_size)
         report(1.0, "superpoints done")
         return Superpoints(labels, adjacency(labels, edges) if edges.size else np.zeros((0, 2), np.int32))
     report(0.0, f"sampling {max_points:,} of {n:,} points")
@@ -131,7 +135,7 @@ def compute_superpoints(
     # pursuit on all N points would see: dense scans get finer superpoints, as they did when
     # cut whole (unweighted, a 1M-point scan was cut like a 100k one: dense-scan purity fell).
     weight = represented * np.sqrt(sample.size / n)
-    sub_labels, sub_edges = cut(scan.xyz[sample], features[sample], values[sample], reg, k, min_size, weight)
+    sub_labels, sub_edges = cut_with(scan.xyz[sample], features[sample], values[sample], reg, k, min_size, weight)
     report(0.6, f"assigning {n:,} points to superpoints")
     # A point whose voxel and all 26 neighbouring voxels are sampled into one superpoint joins
     # it (its nearest samples lie there); only points near a boundary are matched by fit.

@@ -685,6 +685,53 @@ def test_a_slow_granularity_recut_does_not_block_the_tab(studio):
     c.close()
 
 
+def test_a_click_goes_through_while_another_tab_s_scan_prepares(studio, monkeypatch, tmp_path):
+    """A large scan's first cut runs its cut pursuit in the cut worker process (it holds the GIL:
+    seconds at 2M points, in which the server answered nothing): here the worker is held busy, so
+    the second tab's scan stays in its cut while the first tab's click goes through (issue 14)."""
+    import subprocess
+
+    from pipeline import apart, superpoints
+
+    here, real = [], superpoints.cut
+    monkeypatch.setattr(superpoints, "cut", lambda xyz, *a: here.append(len(xyz)) or real(xyz, *a))
+    monkeypatch.setattr(apart, "APART_ABOVE", 1000)  # the demo scans count as large
+    c = connect(studio)
+    s = session_of(studio, c)
+    view = next(iter(studio.views.values()))
+    flag = tmp_path / "release"
+    busy = apart._worker().submit(subprocess.run, ["sh", "-c", f"until [ -e '{flag}' ]; do sleep 0.05; done"])
+    other = ViserClient(studio.port)
+    try:
+        other.camera((1.2, 0.8, 1.7), (0, 0, 0))
+        other.wait(lambda: re.search(r"\d+ superpoints", other.texts()), 60, "the second tab's first scan")
+        kettle = next(o for o in other.props("Scan")["options"] if o.startswith("Kettle_0"))
+        other.set_value("Scan", kettle)
+        other.click_button("Load scan")
+        key = kettle.rsplit(" (", 1)[0]
+        other.wait(lambda: key in studio._preparations, 30, "the kettle's preparation")
+        prep = studio.preparation(key)
+        other.wait(lambda: prep.text.startswith("superpoints of"), 30, "the kettle's cut")
+        c.set_value("Tool", "paint")
+        c.wait(lambda: view.tool == "paint", 5, "paint tool")
+        c.click_button("New instance")
+        _, origin, direction = front_point(c, studio)
+        version = s.version
+        c.click_scene(origin, direction)
+        c.wait(lambda: s.version > version, 10, "the click during the other scan's cut")
+        assert not busy.done()
+        with pytest.raises(TimeoutError):  # the kettle is still in its cut, behind the busy worker
+            prep.superpoints(timeout=0)
+    finally:
+        flag.touch()
+    other.wait(lambda: re.search(r"\*\*Kettle_0\.npz\*\*: [\d,]+ points, \d+ superpoints", other.texts()), 60, "the kettle")
+    kettle_n = studio.info(key).scan.n
+    assert kettle_n not in here  # its cut pursuit never ran in the server process
+    assert np.array_equal(studio.preparation(key).superpoints().labels, superpoints.compute_superpoints(studio.info(key).scan).labels)
+    other.close()
+    c.close()
+
+
 def test_next_click_names_the_instance_the_click_really_makes_after_an_undo(studio):
     c = connect(studio)
     s = session_of(studio, c)

@@ -280,3 +280,21 @@ def test_listeners_see_every_change(scan):
     s.undo()
     s.redo()
     assert seen == [1, 2, 3]
+
+
+def test_global_instances_numbers_pairs_in_sem_then_ins_order():
+    """One id per labeled (sem, ins) pair, in the order of np.unique over the pairs (the row-wise
+    unique it replaced), across the whole int32 range of instance ids; unlabeled points get -1."""
+    from app.labels import global_instances
+
+    rng = np.random.default_rng(0)
+    sem = rng.integers(-1, 6, 5000).astype(np.int32)
+    ins = rng.choice(np.array([-2**31, -5, -1, 0, 1, 2, 7, 2**31 - 1], np.int32), 5000)
+    sem[:2] = [2**31 - 1, 0]
+    got_sem, got = global_instances(sem, ins)
+    labeled = sem >= 0
+    _, want = np.unique(np.stack([sem[labeled], ins[labeled]], 1), axis=0, return_inverse=True)
+    assert np.array_equal(got[labeled], want.ravel()) and (got[~labeled] == -1).all()
+    assert np.array_equal(got_sem, np.where(labeled, sem, -1))
+    none_sem, none_ins = global_instances(sem, None)  # no instances: one per part
+    assert np.array_equal(none_ins[labeled], np.unique(sem[labeled], return_inverse=True)[1])
