@@ -35,7 +35,7 @@ import maxflow
 import numpy as np
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
-from scipy.sparse.linalg import cg, spsolve
+from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
 from pipeline.scan import Scan
@@ -386,32 +386,88 @@ def refine_points(graph: PointGraph, lv: Level, inside: np.ndarray, mask: np.nda
         idx = np.union1d(idx, np.flatnonzero(conflict))
     if not len(idx):
         return mask
-    w = graph.weights
-    rows = w[idx]  # the domain's edges, to anywhere
-    sub = rows[:, idx]  # ... and among the domain
+    # The domain's edges straight from the CSR arrays: scipy's row and column fancy indexing,
+    # its sparse sums and Laplacian build, and cg's operator wrappers were most of a click's CPU.
+    m = len(idx)
+    row, col, val = _row_entries(graph.weights, idx)  # the domain's edges, to anywhere
+    local = np.full(graph.n, -1, np.int64)
+    local[idx] = np.arange(m)
+    col_local = local[col]
+    inner = col_local >= 0
     here = mask[idx].astype(np.float64)
-    to_in = rows @ mask.astype(np.float64) - sub @ here  # pull of the neighbours outside the domain
-    to_out = np.asarray(rows.sum(axis=1)).ravel() - np.asarray(sub.sum(axis=1)).ravel() - to_in
+    out_row, out_val, out_in = row[~inner], val[~inner], mask[col[~inner]]
+    to_in = np.bincount(out_row[out_in], out_val[out_in], m).astype(np.float64)  # pull of the neighbours outside the domain
+    to_out = np.bincount(out_row[~out_in], out_val[~out_in], m).astype(np.float64)
     to_in += STAY * graph.degree[idx] * here  # a weak tie to the atom-level side: a domain that
     to_out += STAY * graph.degree[idx] * (1 - here)  # covers everything still has both sides
-    local = np.full(graph.n, -1, np.int64)
-    local[idx] = np.arange(len(idx))
-    value = np.full(len(idx), np.nan)
+    value = np.full(m, np.nan)
     value[local[positive][local[positive] >= 0]] = 1.0
     value[local[negative][local[negative] >= 0]] = 0.0
     free = np.isnan(value)
     solved = np.where(free, here, value)
     if free.any():
-        fixed = ~free
-        deg = np.asarray(sub.sum(axis=1)).ravel() + to_in + to_out
-        lap = (sparse.diags(deg + 1e-9) - sub).tocsr()[free][:, free]
-        rhs = to_in[free] + sub[free][:, fixed] @ value[fixed]
-        diag = lap.diagonal()
-        x, _ = cg(lap, rhs, x0=here[free], rtol=1e-4, maxiter=CG_STEPS, M=sparse.diags(1.0 / diag))
-        solved[free] = x
+        r, c, v = row[inner], col_local[inner], val[inner]
+        deg = np.bincount(r, v, m).astype(np.float64) + to_in + to_out + 1e-9
+        f = int(free.sum())
+        at = np.full(m, -1, np.int64)
+        at[free] = np.arange(f)
+        free_row = free[r]
+        both = free_row & free[c]
+        # the entries come row by row, columns ascending: the free block's CSR without a sort
+        counts = np.bincount(at[r[both]], minlength=f)
+        off = sparse.csr_matrix((v[both], at[c[both]], np.r_[0, np.cumsum(counts)]), shape=(f, f))
+        to_fixed = free_row & ~free[c]
+        rhs = to_in[free] + np.bincount(at[r[to_fixed]], v[to_fixed] * value[c[to_fixed]], f).astype(np.float64)
+        solved[free] = _jacobi_cg(deg[free], off, rhs, here[free], rtol=1e-4, maxiter=CG_STEPS)
     out = mask.copy()
     out[idx] = solved > 0.5
     return out
+
+
+def _row_entries(w: sparse.csr_matrix, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(position in `rows`, column, value) of every stored entry of CSR `w`'s `rows`, row by row."""
+    start = w.indptr[rows].astype(np.int64)
+    counts = w.indptr[rows + 1] - start
+    first = np.cumsum(counts) - counts  # where each row's run starts in the output
+    at = np.arange(int(counts.sum())) + np.repeat(start - first, counts)
+    return np.repeat(np.arange(len(rows)), counts), w.indices[at], w.data[at]
+
+
+def _neighbours(w: sparse.csr_matrix, rows: np.ndarray) -> np.ndarray:
+    """The columns of CSR `w`'s `rows`, with repeats (`_row_entries` without rows and values)."""
+    start = w.indptr[rows]
+    counts = w.indptr[rows + 1] - start
+    return w.indices[np.arange(int(counts.sum())) + np.repeat(start - (np.cumsum(counts) - counts), counts)]
+
+
+def _jacobi_cg(diag: np.ndarray, off: sparse.csr_matrix, b: np.ndarray, x: np.ndarray, rtol: float, maxiter: int) -> np.ndarray:
+    """Solve (diag(diag) - off) x = b: scipy.sparse.linalg.cg(..., x0=x, rtol=rtol, maxiter=maxiter,
+    M=diags(1 / diag))'s algorithm step for step, without its operator wrappers or building the matrix."""
+    x = np.array(x, np.float64)
+    inv_diag = 1.0 / diag
+    apply = lambda y: diag * y - off @ y  # noqa: E731
+    bnrm2 = np.linalg.norm(b)
+    if bnrm2 == 0:
+        return b
+    atol = rtol * bnrm2
+    r = b - apply(x) if x.any() else b.copy()
+    rho_prev, p = None, None
+    for iteration in range(maxiter):
+        if np.linalg.norm(r) < atol:
+            break
+        z = inv_diag * r
+        rho = np.dot(r, z)
+        if iteration > 0:
+            p *= rho / rho_prev
+            p += z
+        else:
+            p = z.copy()
+        q = apply(p)
+        alpha = rho / np.dot(p, q)
+        x += alpha * p
+        r -= alpha * q
+        rho_prev = rho
+    return x
 
 
 def _near_border(graph: PointGraph, lv: Level, inside: np.ndarray, band: np.ndarray, rings: int = RINGS) -> np.ndarray:
@@ -423,20 +479,24 @@ def _near_border(graph: PointGraph, lv: Level, inside: np.ndarray, band: np.ndar
     near = np.zeros(graph.n, bool)
     near[cross.ravel()] = True
     frontier = np.flatnonzero(near)
+    seen = near | ~band  # reached, or outside the band (never entered)
+    stamp = np.empty(graph.n, np.int64)
     for _ in range(rings):
         if not len(frontier):
             break
-        nb = graph.weights[frontier].indices
-        nb = nb[band[nb] & ~near[nb]]
-        near[nb] = True
-        frontier = np.unique(nb)
-    return np.flatnonzero(near & band)
+        nb = _neighbours(graph.weights, frontier)
+        nb = nb[~seen[nb]]
+        stamp[nb] = np.arange(len(nb))  # each new point once, without a sort
+        nb = nb[stamp[nb] == np.arange(len(nb))]
+        seen[nb] = True
+        frontier = nb
+    return np.flatnonzero(seen & band)
 
 
 def _conflict(lab: np.ndarray, positive: np.ndarray, negative: np.ndarray) -> np.ndarray:
     """(N,) bool: points of atoms holding seeds of both signs (always cut, whole)."""
     both = np.intersect1d(lab[positive], lab[negative]) if len(negative) and len(positive) else np.zeros(0, np.int64)
-    return np.isin(lab, both)
+    return np.isin(lab, both) if len(both) else np.zeros(len(lab), bool)
 
 
 def part_logodds(probabilities: np.ndarray, part: int, eps: float = 1e-3) -> np.ndarray:
