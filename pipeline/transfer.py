@@ -1,0 +1,158 @@
+"""Label transfer: part labels carried over from the stored shapes, aligned to the new scan.
+
+PartNet-like shapes of one category share a layout (lids on top, doors in front, legs at the
+corners), so after the canonical frame (`pipeline.detectors.prototype.orient`) each point of a new
+scan mostly has the label of the nearest point of a stored shape in the same place. Both clouds
+are first scaled to their bounding boxes ([-1, 1] per axis: a wide cabinet and a narrow one then
+put their doors at the same coordinates), then refined by a few ICP steps of a per-axis scale and
+shift. Every stored shape (and its mirror in x: parts are mostly symmetric) votes; a shape that fits
+the scan better (symmetric chamfer distance) votes more, and a point far from any stored point
+votes little. The votes are per superpoint: the share of its sampled points' weight per class.
+
+It is one member of the prototype's ensemble (with the MLP, kNN and LightGBM on superpoint
+descriptors, `pipeline.ensemble`). Tried and dropped as an instance cue (two superpoints landing
+on different instances of the best-fitting stored shapes = two instances): dev split seed 0,
+StorageFurniture/Table/Oven/Refrigerator, mAP50 22.8 -> 24.4 at K=4 but 22.8 -> 22.1 at K=8, and
+Bottle at K=1 43.7 -> 28.6 (stored bottles with a two-piece lid split test lids in two).
+
+Own code over scipy's cKDTree: a few thousand points per shape need no registration pipeline.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+REF_POINTS = 2048  # points kept per stored shape (in the prompt)
+PER_SUPERPOINT = 12  # points of each scan superpoint that vote
+ICP_STEPS = 4
+TEMPERATURE = 0.02  # chamfer distance (box-normalized units) that costs a shape a factor e of its vote
+BANDWIDTH = 0.08  # distance at which a point's vote falls to exp(-1/2)
+
+
+@dataclass(frozen=True, eq=False)
+class References:
+    xyz: np.ndarray  # (R*P, 3) float32 box-normalized points of every stored shape
+    cls: np.ndarray  # (R*P,) int32 class (0 = other, j + 1 = part j)
+    key: np.ndarray  # (R*P,) int32 instance key (-1 = other), unique per shape
+    start: np.ndarray  # (R + 1,) offsets of each shape's points
+
+
+def box_normalized(xyz: np.ndarray, hull: np.ndarray | None = None) -> np.ndarray:
+    """Points scaled to the bounding box of `hull` (default: the points), [-1, 1] per axis."""
+    ref = xyz if hull is None else hull
+    lo, hi = ref.min(axis=0), ref.max(axis=0)
+    return (xyz - (lo + hi) / 2) / np.maximum((hi - lo) / 2, 1e-6)
+
+
+def reference(xyz: np.ndarray, cls: np.ndarray, key: np.ndarray, seed: int = 0) -> tuple[np.ndarray, ...]:
+    """One stored shape's subsample: box-normalized points, their class and instance key."""
+    pick = np.random.default_rng(seed).permutation(len(xyz))[:REF_POINTS]
+    pick.sort()
+    return box_normalized(np.asarray(xyz, np.float64))[pick].astype(np.float32), cls[pick].astype(np.int32), key[pick].astype(np.int32)
+
+
+def references(shapes: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], seed: int = 0) -> References:
+    """The references of several stored shapes, each shape's instance keys made unique."""
+    xyz, cls, key, start = [], [], [], [0]
+    for i, (p, c, k) in enumerate(shapes):
+        a, b, kk = reference(p, c, k, seed + i)
+        xyz.append(a)
+        cls.append(b)
+        key.append(np.where(kk >= 0, kk + (i << 20), -1).astype(np.int32))
+        start.append(start[-1] + len(a))
+    return References(np.concatenate(xyz), np.concatenate(cls), np.concatenate(key), np.asarray(start, np.int64))
+
+
+def shape_references(shapes: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]], seed: int = 0) -> dict[str, np.ndarray]:
+    """The prompt tensors of stored shapes given as (xyz, sem, ins, confirmed): class 0 = other;
+    a point the user never confirmed that was left as other gets -1 and teaches nothing."""
+    rows = []
+    for xyz, sem, ins, confirmed in shapes:
+        sem = np.asarray(sem, np.int64)
+        cls = sem + 1
+        if confirmed is not None and np.shape(confirmed) == sem.shape:
+            cls = np.where((sem < 0) & ~np.asarray(confirmed, bool), -1, cls)
+        ins = np.asarray(ins if ins is not None else np.zeros(len(sem)), np.int64)
+        rows.append((xyz, cls, np.where(sem >= 0, sem * 1000 + np.clip(ins, 0, 999), -1)))
+    return as_tensors(references(rows, seed))
+
+
+def as_tensors(refs: References) -> dict[str, np.ndarray]:
+    return {"transfer_xyz": refs.xyz, "transfer_cls": refs.cls, "transfer_key": refs.key, "transfer_start": refs.start}
+
+
+def from_tensors(t: dict[str, np.ndarray]) -> References | None:
+    if "transfer_xyz" not in t:
+        return None
+    return References(t["transfer_xyz"], t["transfer_cls"], t["transfer_key"], t["transfer_start"].astype(np.int64))
+
+
+def voters(labels: np.ndarray, count: int, per: int = PER_SUPERPOINT, seed: int = 0) -> np.ndarray:
+    """Indices of at most `per` seeded random points of each superpoint (every superpoint votes)."""
+    order = np.random.default_rng(seed).permutation(len(labels))
+    order = order[np.argsort(labels[order], kind="stable")]
+    first = np.searchsorted(labels[order], np.arange(count))
+    rank = np.arange(len(order)) - first[labels[order]]
+    return np.sort(order[rank < per])
+
+
+def _align(q: np.ndarray, r: np.ndarray, tree: cKDTree) -> tuple[np.ndarray, float]:
+    """q under a per-axis scale and shift fitted by ICP onto r (both directions), and its chamfer."""
+    moved = q.copy()
+    back = cKDTree(moved)
+    for _ in range(ICP_STEPS):
+        _, to_r = tree.query(moved)
+        _, to_q = back.query(r)
+        src = np.vstack([q, q[to_q]])
+        dst = np.vstack([r[to_r], r])
+        mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+        cs, cd = src - mu_s, dst - mu_d
+        scale = np.clip((cs * cd).sum(axis=0) / np.maximum((cs * cs).sum(axis=0), 1e-12), 0.7, 1.4)
+        moved = (q - mu_s) * scale + mu_d
+        back = cKDTree(moved)
+    d_r, _ = tree.query(moved)
+    d_q, _ = back.query(r)
+    return moved, float(d_r.mean() + d_q.mean()) / 2
+
+
+@dataclass(frozen=True, eq=False)
+class Transfer:
+    votes: np.ndarray  # (S, C) class shares per superpoint (rows of zeros: no stored point near)
+    points: np.ndarray  # (V,) the voting points (indices into the scan)
+    nearest: np.ndarray  # (F, V) per fit (a stored shape or its mirror), each voting point's nearest reference point
+    weight: np.ndarray  # (F,) each fit's share of the vote
+
+
+def transfer(refs: References, xyz: np.ndarray, hull: np.ndarray, labels: np.ndarray, count: int, classes: int, mirror: bool = True) -> Transfer:
+    """Class shares per superpoint from the stored shapes (the scan already in their frame)."""
+    pts = voters(labels, count)
+    q = box_normalized(np.asarray(xyz, np.float64)[pts], np.asarray(hull, np.float64))
+    near, dist, cost = [], [], []
+    for r in range(len(refs.start) - 1):
+        lo, hi = refs.start[r], refs.start[r + 1]
+        ref = refs.xyz[lo:hi].astype(np.float64)
+        for flip in (1.0, -1.0) if mirror else (1.0,):
+            target = ref * np.array([flip, 1.0, 1.0])
+            tree = cKDTree(target)
+            moved, chamfer = _align(q, target, tree)
+            d, nn = tree.query(moved)
+            near.append(nn + lo)
+            dist.append(d)
+            cost.append(chamfer)
+    cost = np.asarray(cost)
+    w = np.exp(-(cost - cost.min()) / TEMPERATURE)
+    w /= w.sum()
+    votes = np.zeros((len(pts), classes))
+    for nn, d, wr in zip(near, dist, w):
+        cls = refs.cls[nn]
+        ok = cls >= 0  # -1: a point the user never confirmed as other teaches nothing
+        np.add.at(votes, (np.flatnonzero(ok), cls[ok]), wr * np.exp(-0.5 * (d[ok] / BANDWIDTH) ** 2))
+    per = np.zeros((count, classes))
+    np.add.at(per, labels[pts], votes)
+    per /= np.maximum(per.sum(axis=1, keepdims=True), 1e-12)
+    return Transfer(per, pts, np.stack(near), w)
+

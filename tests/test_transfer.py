@@ -1,0 +1,80 @@
+"""Label transfer and the ensemble members of the prototype (pipeline.transfer, pipeline.ensemble)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.demo import generate
+from pipeline.detectors.prototype import PrototypeDetector, predict, size_prior, transfer_tensors
+from pipeline.ensemble import fit_gbm, fit_knn, gbm_probs, knn_probs
+from pipeline.features import moments
+from pipeline.superpoints import compute_superpoints
+from pipeline.transfer import box_normalized, from_tensors, transfer, voters
+
+POINTS = 4000
+
+
+def test_box_normalized_fills_the_unit_box():
+    xyz = np.random.default_rng(0).uniform([-2, 0, 1], [3, 0.5, 1.2], (500, 3))
+    p = box_normalized(xyz)
+    assert np.allclose(p.min(axis=0), -1) and np.allclose(p.max(axis=0), 1)
+
+
+def test_every_superpoint_gets_voters():
+    labels = np.random.default_rng(1).integers(0, 40, 3000)
+    labels[labels == 7] = 8  # one id unused would break `count`; keep all 0..39 but 7
+    labels[0] = 7
+    pts = voters(labels, 40, per=5)
+    counts = np.bincount(labels[pts], minlength=40)
+    assert counts.min() >= 1 and counts.max() <= 5 and np.unique(pts).size == pts.size
+
+
+def test_a_shape_transferred_onto_a_stretched_copy_keeps_its_labels():
+    """A stored chair's labels land on the same chair made wider and taller: the box normalization
+    and the per-axis ICP take the stretch out."""
+    chair = generate("Chair", seed=0, points=POINTS)
+    t = transfer_tensors([chair], chair.parts, seed=0)
+    stretched = chair.xyz * np.array([1.3, 0.8, 1.0], np.float32)
+    sp = compute_superpoints(chair)
+    m = moments(chair, sp)
+    tr = transfer(from_tensors(t), stretched, stretched, sp.labels, sp.count, len(chair.parts) + 1)
+    pred = tr.votes.argmax(axis=1) - 1
+    truth = chair.sem
+    hit = (pred[sp.labels] == truth).mean()
+    assert hit > 0.85, f"transfer gave {hit:.2f} of the points their own label back"
+    assert m.count.sum() == chair.n
+
+
+def test_knn_and_gbm_members_learn_separable_classes():
+    rng = np.random.default_rng(0)
+    x = np.r_[rng.normal(-2, 0.5, (200, 4)), rng.normal(2, 0.5, (200, 4))]
+    y = np.r_[np.zeros(200), np.ones(200)].astype(np.int64)
+    w = np.ones(400, np.float32)
+    q = np.array([[-2.0] * 4, [2.0] * 4])
+    knn = knn_probs(fit_knn(x, y, w), q, 3)
+    gbm = gbm_probs(fit_gbm(x, y, w, 3), q)
+    for p in (knn, gbm):
+        assert p.shape == (2, 3) and np.allclose(p.sum(axis=1), 1)
+        assert p[0].argmax() == 0 and p[1].argmax() == 1
+    assert fit_gbm(x, np.zeros(400, np.int64), w, 3) is None  # one class: nothing to boost
+
+
+def test_the_ensemble_proposes_a_held_out_chair():
+    train = [generate("Chair", seed=s, points=POINTS) for s in (0, 1)]
+    test = generate("Chair", seed=5, points=POINTS)
+    prompt = PrototypeDetector(epochs=150).tune(train, train[0].parts)
+    assert "knn_x" in prompt.tensors and prompt.meta.get("gbm") and "transfer_xyz" in prompt.tensors
+    sp = compute_superpoints(test)
+    pred, conf, _ = predict(prompt, test, sp, test.parts)
+    hit = (pred[sp.labels] == test.sem)[test.sem >= 0].mean()
+    assert hit > 0.7 and ((conf > 0) & (conf <= 1)).all()
+
+
+def test_fragments_score_below_whole_instances():
+    chair = generate("Chair", seed=0, points=POINTS)
+    prompt = PrototypeDetector(epochs=50).tune([chair], chair.parts)
+    least = prompt.tensors["size_min"]
+    j = int(np.argmax(least))
+    part = np.array([j, j, -1])
+    f = size_prior(prompt, part, np.array([least[j], least[j] * 0.05, 0.01]), chair.parts)
+    assert f[0] == 1.0 and f[1] < 0.2 and f[2] == 1.0
