@@ -29,11 +29,12 @@ import sqlite_utils
 
 from pipeline.atomic import atomic_save_npz, atomic_write_bytes
 from pipeline.detectors import prompt_key
-from pipeline.errors import ScanError, StoreError
+from pipeline.errors import PartslipError, ScanError, StoreError
 from pipeline.formats import PickleRefused, read_arrays
 from pipeline.orientation import check_rotation
 from pipeline.project import Project, check_category, check_parts
 from pipeline.scan import Scan
+from pipeline.superpoints import Superpoints, compute_superpoints
 
 T = TypeVar("T")
 
@@ -200,6 +201,49 @@ class StoredScan(Scan):
     """A shape loaded from the store: a Scan plus which points' labels the user confirmed."""
 
     confirmed: np.ndarray | None = None  # (N,) bool, None = every label confirmed
+    superpoints: Superpoints | None = None  # kept at push time (None: a store from before, or another cut)
+
+
+# The superpoints of a pushed scan are kept beside its points (labels/scans/<digest>.superpoints.npz),
+# so tuning never recomputes them: cutting 16 stored shapes was 16-20 s of a 23-25 s cold tune
+# (issue 11). They are a cache: a missing, damaged or stale file (another cut than SUPERPOINT_CUT)
+# only means they are computed again, and `save_superpoints` keeps them for next time.
+SUPERPOINTS_SUFFIX = ".superpoints.npz"
+
+
+def superpoint_cut() -> str:
+    """What the kept superpoints were cut with: compute_superpoints' defaults and the module's
+    constants; a change to any of them makes old files stale."""
+    import inspect
+
+    from pipeline import superpoints as S
+
+    defaults = {k: v.default for k, v in inspect.signature(S.compute_superpoints).parameters.items() if v.default is not inspect.Parameter.empty and k != "progress"}
+    consts = {k: getattr(S, k) for k in ("COLOR_WEIGHT", "POSITION_WEIGHT", "THREADS", "CP_OPTIONS", "CUT_POINTS", "ASSIGN_K") if hasattr(S, k)}
+    return json.dumps({"defaults": defaults, "constants": consts}, sort_keys=True, default=str)
+
+
+def superpoints_file(scan_file: str) -> str:
+    return scan_file.removesuffix(".npz") + SUPERPOINTS_SUFFIX
+
+
+def _read_superpoints(path: Path, n: int) -> Superpoints | None:
+    """The kept superpoints of a scan of n points, or None when absent, unreadable or stale."""
+    if not path.is_file():
+        return None
+    try:
+        z = read_arrays(path)
+        if str(z["cut"]) != superpoint_cut():
+            return None
+        labels, edges = np.asarray(z["labels"]).astype(np.int32), np.asarray(z["edges"]).astype(np.int32)
+    except (PartslipError, KeyError, ValueError, TypeError):
+        return None
+    count = int(labels.max()) + 1 if labels.size else 0
+    if labels.shape != (n,) or labels.min(initial=0) < 0 or edges.ndim != 2 or edges.shape[1:] != (2,) or (edges.size and (edges.min() < 0 or edges.max() >= count)):
+        return None
+    if np.bincount(labels, minlength=count).min(initial=1) == 0:
+        return None
+    return Superpoints(labels=labels, edges=edges)
 
 
 def _read_confirmed(path: Path, n: int, what: str, hint: str) -> np.ndarray | None:
@@ -331,7 +375,7 @@ class Store:
 
     def push(
         self, scan: Scan, category: str | None = None, source: str | None = None, who: str | None = None,
-        confirmed: np.ndarray | None = None,
+        confirmed: np.ndarray | None = None, superpoints: Superpoints | None = None,
     ) -> int:
         """Store a labeled scan and enqueue tuning for its category; returns the shape id.
 
@@ -339,7 +383,8 @@ class Store:
         revision's files and row stay as history). `confirmed` (N,) bool marks the points whose
         label the user set or confirmed (None: all of them); it is saved in the label file and
         handed back by `load_shape` (`StoredScan.confirmed`), so tuning can weigh them more and
-        not teach the unconfirmed rest as "other".
+        not teach the unconfirmed rest as "other". The scan's superpoints (`superpoints`, e.g. the
+        app's prepared ones, else computed here) are kept beside its points for tuning.
         """
         category = check_category(category or scan.category or "")
         source = source if source is not None else (scan.source or None)
@@ -362,6 +407,7 @@ class Store:
         who = who or _user()
 
         scan_rel = self._write_scan(scan)
+        self._keep_superpoints(scan, scan_rel, superpoints)
         label_rel = f"labels/l-{uuid.uuid4().hex}.npz"
         atomic_save_npz(self.folder / label_rel, sem=sem, ins=ins, parts=np.array(parts, dtype=str), **extra)
 
@@ -402,7 +448,26 @@ class Store:
             raise
         if not (self.folder / scan_rel).exists():  # a concurrent remove of an identical scan took it
             self._write_scan(scan)
+            self._keep_superpoints(scan, scan_rel, superpoints)
         return shape_id
+
+    def _keep_superpoints(self, scan: Scan, scan_rel: str, superpoints: Superpoints | None) -> None:
+        path = self.folder / superpoints_file(scan_rel)
+        if _read_superpoints(path, scan.n) is not None:
+            return
+        sp = superpoints if superpoints is not None and superpoints.labels.shape == (scan.n,) else compute_superpoints(scan)
+        self._save_superpoints(path, sp)
+
+    @staticmethod
+    def _save_superpoints(path: Path, sp: Superpoints) -> None:
+        atomic_save_npz(path, labels=np.asarray(sp.labels, np.int32), edges=np.asarray(sp.edges, np.int32).reshape(-1, 2), cut=np.array(superpoint_cut()))
+
+    def save_superpoints(self, shape_id: int, sp: Superpoints) -> None:
+        """Keep superpoints computed for a stored shape that had none (a store from before they
+        were kept, or a changed cut), so the next tuning does not compute them again."""
+        info = self.shape(shape_id)
+        if sp.labels.shape == (info.points,):
+            self._save_superpoints(self.folder / superpoints_file(info.scan_file), sp)
 
     def _write_scan(self, scan: Scan) -> str:
         """The scan's points as an uncompressed NPZ named by their content (identical scans share it)."""
@@ -477,6 +542,7 @@ class Store:
         confirmed = _read_confirmed(label_path, n, f"label file of stored shape {info.id}", hint)
         return StoredScan(
             confirmed=confirmed,
+            superpoints=_read_superpoints(self.folder / superpoints_file(info.scan_file), n),
             xyz=points["xyz"].astype(np.float32),
             rgb=points["rgb"].astype(np.uint8),
             normal=points["normal"].astype(np.float32),
@@ -506,6 +572,8 @@ class Store:
                 _enqueue(db, info.category, now_iso())
             for rel in files:  # inside the transaction: no push of the same scan can commit meanwhile
                 (self.folder / rel).unlink(missing_ok=True)
+                if rel.startswith("labels/scans/"):
+                    (self.folder / superpoints_file(rel)).unlink(missing_ok=True)
             return files
 
         self._tx(delete)

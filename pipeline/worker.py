@@ -32,6 +32,7 @@ from pipeline.errors import PartslipError, StoreError
 from pipeline.project import Project
 from pipeline.scan import Scan
 from pipeline.store import Job, NewVersion, Store
+from pipeline.superpoints import compute_superpoints
 
 DEFAULT_POLL_S = 1.0
 DEFAULT_STALE_S = 60.0
@@ -68,6 +69,16 @@ def remap_labels(scan: Scan, parts: Sequence[str]) -> Scan:
     return replace(scan, sem=sem, ins=ins, parts=parts)
 
 
+def kept_superpoints(store: Store, shape_id: int, scan: Scan) -> Scan:
+    """A stored shape with its superpoints: a shape pushed before they were kept (or under another
+    cut) gets them computed once and saved, so later tunings do not compute them again."""
+    if getattr(scan, "superpoints", None) is not None or not hasattr(scan, "superpoints"):
+        return scan
+    sp = compute_superpoints(scan)
+    store.save_superpoints(shape_id, sp)
+    return replace(scan, superpoints=sp)
+
+
 @dataclass(frozen=True)
 class TrainingSet:
     shapes: tuple[Scan, ...]
@@ -84,7 +95,7 @@ def training_set(store: Store, project: Project, category: str) -> TrainingSet:
     shapes, ids, skipped = [], [], []
     for info in store.shapes(category):
         try:
-            shapes.append(remap_labels(store.load_shape(info.id), parts))
+            shapes.append(remap_labels(kept_superpoints(store, info.id, store.load_shape(info.id)), parts))
             ids.append(info.id)
         except PartslipError as exc:
             skipped.append(str(exc))

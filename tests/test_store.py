@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from pipeline.demo import generate
+from pipeline.detectors.prototype import PrototypeDetector
 from pipeline.errors import ScanError, StoreError
 from pipeline.store import SCHEMA_VERSION, Store
 from tests.conftest import ROOT, SHARED_DATA, needs_shared_data
@@ -169,6 +170,7 @@ import threading
 import time
 from dataclasses import replace
 from pipeline.demo import generate
+from pipeline.detectors.prototype import PrototypeDetector
 from pipeline.store import Store
 folder, tag, count = sys.argv[1], sys.argv[2], int(sys.argv[3])
 base = generate("Kettle", seed=3, points=1500)
@@ -293,3 +295,49 @@ def test_real_shapes_round_trip_through_the_store(tmp_path):
         np.testing.assert_array_equal(loaded.ins, scan.ins)
         np.testing.assert_allclose(loaded.original_xyz(), scan.original_xyz())
     assert len(store.shapes("StorageFurniture")) == len(files)
+
+
+def test_push_keeps_the_scans_superpoints_and_tuning_uses_them(tmp_path, chair, monkeypatch):
+    """Issue 11 (cold tune): the superpoints are cut at push time and loaded with the shape, so a
+    worker's first tuning never cuts them again; a store from before (no file) or a changed cut
+    (stale file) still works: they are computed once and kept."""
+    import pipeline.detectors.prototype as prototype
+    import pipeline.store as store_module
+    from pipeline.project import Project
+    from pipeline.store import superpoints_file
+    from pipeline.superpoints import compute_superpoints
+    from pipeline.worker import training_set
+
+    store = Store(tmp_path)
+    sid = store.push(chair, "Chair", source="c")
+    kept = store.load_shape(sid).superpoints
+    fresh = compute_superpoints(chair)
+    assert kept is not None and np.array_equal(kept.labels, fresh.labels) and np.array_equal(kept.edges, fresh.edges)
+    prototype._SAMPLES.clear()
+    monkeypatch.setattr(prototype, "compute_superpoints", lambda *a, **k: pytest.fail("recomputed at tune time"))
+    PrototypeDetector(epochs=20).tune([store.load_shape(sid)], chair.parts)
+    monkeypatch.undo()
+
+    path = tmp_path / superpoints_file(store.shape(sid).scan_file)
+    monkeypatch.setattr(store_module, "superpoint_cut", lambda: "another cut")
+    assert store.load_shape(sid).superpoints is None  # stale: ignored, not an error
+    monkeypatch.undo()
+    path.write_bytes(b"not an npz")
+    assert store.load_shape(sid).superpoints is None  # damaged: ignored, not an error
+    path.unlink()
+    assert store.load_shape(sid).superpoints is None  # a store from before
+    shapes = training_set(store, Project.open(tmp_path), "Chair").shapes
+    assert shapes[0].superpoints is not None and path.is_file()  # computed once and kept
+    assert np.array_equal(store.load_shape(sid).superpoints.labels, fresh.labels)
+    store.remove(sid)
+    assert not path.exists()
+
+
+def test_push_takes_the_apps_prepared_superpoints(tmp_path, chair, monkeypatch):
+    import pipeline.store as store_module
+    from pipeline.superpoints import compute_superpoints
+
+    sp = compute_superpoints(chair)
+    monkeypatch.setattr(store_module, "compute_superpoints", lambda *a, **k: pytest.fail("cut again"))
+    sid = Store(tmp_path).push(chair, "Chair", source="c", superpoints=sp)
+    assert np.array_equal(Store(tmp_path).load_shape(sid).superpoints.labels, sp.labels)

@@ -3,7 +3,8 @@ peak memory of Grounding DINO / OWLv2 at their published sizes.
 
 Prototype (the default detector, no weights): tune on --shapes stored shapes of one category
 (../shared/data/fused when present, demo scans otherwise) twice, cold (each shape's superpoints
-computed, as on a worker's first job) and warm (they are cached, as on every later push), then
+computed, as for shapes that come without them), from a store (the superpoints kept at push time,
+loaded with the shapes: a worker's first job) and warm (cached in the process), then
 propose on a prepared --points scan of the same category (views and superpoints done: what the app
 does on Propose). Targets: tune <= 10 s, propose <= 0.3 s. Wall seconds beside CPU seconds (this
 process), since other load on a shared machine disturbs the wall clock.
@@ -90,6 +91,7 @@ def bench_prototype(args: argparse.Namespace) -> dict:
         cache.clear()  # cold: no shape's superpoints known yet
     cold, cold_cpu, _ = clock(lambda: detector.tune(shapes, parts))
     warm, warm_cpu, prompt = clock(lambda: detector.tune(shapes, parts), max(args.repeat, 2))
+    store_row = tune_from_store(shapes, category, parts, detector, cache)
     scene = prepare(held, size=args.image)  # "prepared": views and superpoints are done before Propose
     propose(scene, parts, detector, prompt)  # warm-up
     wall, cpu, (_, seg) = clock(lambda: propose(scene, parts, detector, prompt), max(args.repeat, 3))
@@ -99,17 +101,41 @@ def bench_prototype(args: argparse.Namespace) -> dict:
         "shapes": len(shapes),
         "propose_points": held.n,
         "tune_cold": {"wall_s": round(cold, 3), "cpu_s": round(cold_cpu, 3)},
+        "tune_cold_store": store_row["tune"],
+        "push": store_row["push"],
         "tune_warm": {"wall_s": round(warm, 3), "cpu_s": round(warm_cpu, 3)},
         "propose": {"wall_s": round(wall, 4), "cpu_s": round(cpu, 4)},
         "targets_s": TARGETS,
     }
     print(f"prototype detector: tune on {len(shapes)} stored shapes of {source}; propose on a prepared {held.n:,}-point scan")
-    for label, key, target in (("tune (cold)", "tune_cold", "tune"), ("tune (warm)", "tune_warm", "tune"), ("propose", "propose", "propose")):
+    rows = (("tune (cold, scans: superpoints computed)", "tune_cold", "tune"), ("tune (cold, from the store: superpoints kept at push)", "tune_cold_store", "tune"),
+            ("tune (warm)", "tune_warm", "tune"), ("propose", "propose", "propose"))
+    print(f"  push {len(shapes)} shapes into a store (superpoints computed there): {store_row['push']['wall_s']:.3f} s wall {store_row['push']['cpu_s']:.3f} s cpu")
+    for label, key, target in rows:
         row = result[key]
         verdict = "ok" if row["wall_s"] <= TARGETS[target] else "over"
-        print(f"  {label:<12} {row['wall_s']:8.3f} s wall {row['cpu_s']:8.3f} s cpu   (target {TARGETS[target]} s, {verdict})")
+        print(f"  {label:<54} {row['wall_s']:8.3f} s wall {row['cpu_s']:8.3f} s cpu   (target {TARGETS[target]} s, {verdict})")
     print(f"  ({seg.instances} instances proposed)", flush=True)
     return result
+
+
+def tune_from_store(shapes, category: str, parts, detector, cache) -> dict:
+    """What a worker's first tuning costs on a store: push the shapes into a temporary project
+    (each push keeps the scan's superpoints), forget every cached sample, then load the shapes
+    from the store and tune (timed together: the worker does both)."""
+    import json
+    import tempfile
+
+    from pipeline.store import Store
+
+    with tempfile.TemporaryDirectory() as folder:
+        Path(folder, "project.json").write_text(json.dumps({"name": "bench", "detector": "prototype", "categories": {category: list(parts)}}))
+        with Store(folder) as store:
+            push, push_cpu, ids = clock(lambda: [store.push(s, category, source=f"bench:{i}") for i, s in enumerate(shapes)])
+            if cache is not None:
+                cache.clear()
+            tune, tune_cpu, _ = clock(lambda: detector.tune([store.load_shape(i) for i in ids], parts))
+    return {"push": {"wall_s": round(push, 3), "cpu_s": round(push_cpu, 3)}, "tune": {"wall_s": round(tune, 3), "cpu_s": round(tune_cpu, 3)}}
 
 
 def peak_reset(device) -> None:
