@@ -23,7 +23,7 @@ def test_bench_detect_on_toy_configs_writes_measured_numbers(tmp_path, capsys):
     report = json.loads(out.read_text())
     proto = report["prototype"]
     assert proto["shapes"] == 1 and proto["propose_points"] == 2000 and proto["source"].startswith("demo scans")
-    for key in ("tune_cold", "tune_warm", "propose"):
+    for key in ("tune_cold", "tune_cold_store", "push", "tune_warm", "propose"):
         assert proto[key]["wall_s"] > 0 and proto[key]["cpu_s"] >= 0
     assert proto["targets_s"] == {"tune": 10.0, "propose": 0.3}
     sizes = report["sizes"]
