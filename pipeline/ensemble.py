@@ -1,5 +1,7 @@
-"""More members for the prototype's superpoint classifier: k nearest neighbours and gradient
-boosting (LightGBM) on the same superpoint descriptors as the MLP (issue 11, item 3).
+"""The prototype's ensemble: k nearest neighbours and gradient boosting (LightGBM) beside its MLP
+on the same superpoint descriptors, label transfer from the stored shapes while few are stored
+(`pipeline.transfer`), and a size prior on instance scores (issue 11, items 3-4). Every choice
+below was measured on the dev split; the numbers sit beside its constant.
 
 Each member gives class probabilities (S, 1 + parts); the prototype averages the members it has.
 kNN keeps (a seeded sample of) the standardized training rows in the prompt; LightGBM's model is
@@ -63,3 +65,60 @@ def _booster(text: str, digest: str):
 def gbm_probs(text: str, x: np.ndarray) -> np.ndarray:
     booster = _booster(text, hashlib.sha1(text.encode()).hexdigest())
     return np.asarray(booster.predict(x, num_threads=1), np.float64)
+
+
+# ---------------------------------------------------------------- how the prototype combines them
+
+# Weights of the MLP, kNN and LightGBM. Dev split seed 0, smoothing 0.5, mIoU / mAP50: MLP alone
+# K=1 41.4/37.7, K=4 54.6/51.1, K=8 52.4/50.3; + kNN 43.1/43.9, 55.7/51.5, 52.5/49.4; + LightGBM
+# alone 43.1/37.3 (K=1); all three 43.8/42.6, 55.4/56.3, 53.7/49.9.
+MEMBERS = (1.0, 1.0, 1.0)
+
+# The label transfer's share (pipeline.transfer), used while the store holds at most
+# TRANSFER_SHAPES shapes. Dev split seed 0 (with the three members and the size prior): 0.3 gave
+# mIoU / mAP50 K=1 43.8/42.6 -> 45.8/44.6, but K=4 55.4/58.2 -> 55.7/52.2 and K=8 53.7/49.5 ->
+# 54.3/47.7, and with 16 shapes its 32 alignments cost ~1 s CPU per proposal. Alone (MLP only,
+# smoothing 1) 0.5 and 1.0 were worse than 0 at K=4 and K=8 (K=8: 51.9 -> 50.7 -> 45.2 mIoU).
+TRANSFER = 0.3
+TRANSFER_SHAPES = 2
+
+# An instance under this share of its part's smallest stored instance scores in proportion
+# (pipeline.instances.size_factor). Dev split seed 0 with the ensemble: mAP50 K=1 44.6 -> 49.0
+# (1.0: 47.6), K=4 56.3 -> 58.2, K=8 49.9 -> 49.5; mIoU unchanged (scores only rank instances).
+SIZE_PRIOR = 0.5
+
+
+def members(t: dict[str, np.ndarray], meta: dict, mlp: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The members' mean class probabilities: the MLP's (`mlp`), kNN's and LightGBM's when the
+    prompt (tensors `t`, `meta`) has them; x the superpoint descriptors."""
+    out, total = MEMBERS[0] * mlp, MEMBERS[0]
+    if MEMBERS[1] > 0 and "knn_x" in t:
+        out, total = out + MEMBERS[1] * knn_probs(t, (x - t["mean"]) / t["std"], mlp.shape[1]), total + MEMBERS[1]
+    if MEMBERS[2] > 0 and meta.get("gbm"):
+        out, total = out + MEMBERS[2] * gbm_probs(meta["gbm"], x), total + MEMBERS[2]
+    return out / total
+
+
+def blend(t: dict[str, np.ndarray], probs: np.ndarray, xyz: np.ndarray, hull: np.ndarray, sp) -> np.ndarray:
+    """`probs` averaged with the label transfer's votes (weight TRANSFER) when the prompt has
+    references; xyz and hull already in the stored shapes' frame."""
+    from pipeline.transfer import from_tensors, transfer
+
+    refs = from_tensors(t)
+    if refs is None or TRANSFER <= 0 or len(refs.start) - 1 > TRANSFER_SHAPES:
+        return probs
+    votes = transfer(refs, xyz, hull, sp.labels, sp.count, probs.shape[1]).votes
+    known = votes.sum(axis=1, keepdims=True) > 0
+    return np.where(known, (1 - TRANSFER) * probs + TRANSFER * votes, probs)
+
+
+def size_prior(prompt, part: np.ndarray, share: np.ndarray, parts) -> np.ndarray:
+    """(I,) factor on each instance's score (`pipeline.instances.size_factor`), parts by name."""
+    from pipeline.instances import size_factor
+
+    t = prompt.tensors
+    if "size_min" not in t or SIZE_PRIOR <= 0:
+        return np.ones(len(part))
+    known = list(prompt.meta.get("parts", []))
+    least = np.array([t["size_min"][known.index(p)] if p in known else 0.0 for p in parts])
+    return size_factor(part, share, least, SIZE_PRIOR)

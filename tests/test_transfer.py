@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.demo import generate
-from pipeline.detectors.prototype import PrototypeDetector, predict, size_prior, transfer_tensors
-from pipeline.ensemble import fit_gbm, fit_knn, gbm_probs, knn_probs
+from pipeline.detectors.prototype import PrototypeDetector, predict
+from pipeline.ensemble import fit_gbm, fit_knn, gbm_probs, knn_probs, size_prior
 from pipeline.features import moments
 from pipeline.superpoints import compute_superpoints
-from pipeline.transfer import box_normalized, from_tensors, transfer, voters
+from pipeline.transfer import box_normalized, from_tensors, shape_references, transfer, voters
 
 POINTS = 4000
 
@@ -33,7 +33,7 @@ def test_a_shape_transferred_onto_a_stretched_copy_keeps_its_labels():
     """A stored chair's labels land on the same chair made wider and taller: the box normalization
     and the per-axis ICP take the stretch out."""
     chair = generate("Chair", seed=0, points=POINTS)
-    t = transfer_tensors([chair], chair.parts, seed=0)
+    t = shape_references([(chair.xyz, chair.sem, chair.ins, None)], seed=0)
     stretched = chair.xyz * np.array([1.3, 0.8, 1.0], np.float32)
     sp = compute_superpoints(chair)
     m = moments(chair, sp)
@@ -63,7 +63,9 @@ def test_the_ensemble_proposes_a_held_out_chair():
     train = [generate("Chair", seed=s, points=POINTS) for s in (0, 1)]
     test = generate("Chair", seed=5, points=POINTS)
     prompt = PrototypeDetector(epochs=150).tune(train, train[0].parts)
-    assert "knn_x" in prompt.tensors and prompt.meta.get("gbm") and "transfer_xyz" in prompt.tensors
+    assert "knn_x" in prompt.tensors and prompt.meta.get("gbm") and "transfer_xyz" in prompt.tensors  # 2 shapes: transfer too
+    many = PrototypeDetector(epochs=20).tune(train + [generate("Chair", seed=s, points=2000) for s in (2, 3)], train[0].parts)
+    assert "transfer_xyz" not in many.tensors and "knn_x" in many.tensors
     sp = compute_superpoints(test)
     pred, conf, _ = predict(prompt, test, sp, test.parts)
     hit = (pred[sp.labels] == test.sem)[test.sem >= 0].mean()

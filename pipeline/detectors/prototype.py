@@ -32,11 +32,11 @@ from scipy.sparse.csgraph import connected_components
 from pipeline.detections import Detections
 from pipeline.detectors.base import Progress, Prompt
 from pipeline.errors import DetectorError
-from pipeline.ensemble import fit_gbm, fit_knn, gbm_probs, knn_probs
+from pipeline.ensemble import TRANSFER_SHAPES, blend, fit_gbm, fit_knn, members, size_prior
 from pipeline.features import Moments, features, moments
-from pipeline.instances import LEAST, contact, edge_features, edge_samples, group, instance_targets, size_factor, smallest_instances, typical_sizes
+from pipeline.instances import LEAST, contact, edge_features, edge_samples, group, instance_targets, smallest_instances, typical_sizes
 from pipeline.segmentation import Segmentation
-from pipeline.transfer import from_tensors, shape_references, transfer
+from pipeline.transfer import shape_references
 from pipeline.superpoints import Superpoints, compute_superpoints, majority
 
 if TYPE_CHECKING:
@@ -233,52 +233,11 @@ def smooth(probs: np.ndarray, m: Moments, beta: float) -> np.ndarray:
     return (probs + beta * around) / (1 + beta)
 
 
-# The label transfer's share of the ensemble (pipeline.transfer), used while the store holds at
-# most TRANSFER_SHAPES shapes. Dev split seed 0 (with the ensemble, size prior): 0.3 gave mIoU /
-# mAP50 K=1 43.8/42.6 -> 45.8/44.6, but K=4 55.4/58.2 -> 55.7/52.2 and K=8 53.7/49.5 -> 54.3/47.7,
-# and with 16 shapes its 32 alignments cost ~1 s per proposal; 0.5 and 1.0 were worse.
-TRANSFER = 0.3
-TRANSFER_SHAPES = 2
-
-
-def transfer_tensors(shapes: Sequence[Scan], parts: Sequence[str], seed: int) -> dict[str, np.ndarray]:
-    """The stored shapes' reference points for `pipeline.transfer`, labels in `parts`."""
-    return shape_references([(sh.xyz, _remap(sh, parts), sh.ins, getattr(sh, "confirmed", None)) for sh in shapes], seed)
-
-
-# Weights of the MLP, kNN and LightGBM (pipeline.ensemble). Dev split seed 0, smoothing 0.5,
-# mIoU / mAP50: MLP alone K=1 41.4/37.7, K=4 54.6/51.1, K=8 52.4/50.3; + kNN 43.1/43.9, 55.7/51.5,
-# 52.5/49.4; + LightGBM alone 43.1/37.3 (K=1); all three 43.8/42.6, 55.4/56.3, 53.7/49.9.
-MEMBERS = (1.0, 1.0, 1.0)
-
-
-def members(prompt: Prompt, x: np.ndarray) -> np.ndarray:
-    """The ensemble's class probabilities: the MLP's, averaged with kNN's and LightGBM's when the
-    prompt has them (`pipeline.ensemble`)."""
-    t = prompt.tensors
-    out, total = MEMBERS[0] * _forward(t, x), MEMBERS[0]
-    if MEMBERS[1] > 0 and "knn_x" in t:
-        out, total = out + MEMBERS[1] * knn_probs(t, (x - t["mean"]) / t["std"], out.shape[1]), total + MEMBERS[1]
-    if MEMBERS[2] > 0 and prompt.meta.get("gbm"):
-        out, total = out + MEMBERS[2] * gbm_probs(prompt.meta["gbm"], x), total + MEMBERS[2]
-    return out / total
-
-
-def blend(prompt: Prompt, probs: np.ndarray, scan: Scan, sp: Superpoints, m: Moments, rot: np.ndarray) -> np.ndarray:
-    """The members' class probabilities averaged with the label transfer's (weight TRANSFER)."""
-    refs = from_tensors(prompt.tensors)
-    if refs is None or TRANSFER <= 0 or len(refs.start) - 1 > TRANSFER_SHAPES:
-        return probs
-    tr = transfer(refs, scan.xyz @ rot.T, m.hull @ rot.T, sp.labels, sp.count, probs.shape[1])
-    votes = tr.votes
-    known = votes.sum(axis=1, keepdims=True) > 0
-    return np.where(known, (1 - TRANSFER) * probs + TRANSFER * votes, probs)
-
-
 # Same-part superpoints touching only along a seam are not joined (pipeline.instances.contact).
-# With predicted parts the gain is small: dev split seed 0, K=1 mAP50 49.0 -> 49.8; K=4 on six
-# categories 53.3 (StorageFurniture 30.9 -> 31.4). Absorbing fragments under half the smallest
-# stored instance (CONTACT_LEAST) undid every cut on predicted doors (0.1: the same as 0).
+# With the true parts it separates doors (StorageFurniture mAP50 44.9 -> 57.9); with predicted
+# parts it measured about nothing (dev split seed 0: K=1 49.0 -> 48.7, K=4 on Box, Cart, Oven,
+# StorageFurniture, Table 53.3 -> 53.3) for ~0.1 s CPU per proposal. Absorbing fragments under
+# CONTACT_LEAST of the smallest stored instance undid every cut on predicted doors (0.5; 0.1 = 0).
 CONTACT_CUT = 0.04
 CONTACT_LEAST = 0.0
 
@@ -300,7 +259,8 @@ def predict(prompt: Prompt, scan: Scan, sp: Superpoints, parts: Sequence[str]) -
     m = moments(scan, sp)
     rot, _ = orient(prompt.tensors, m)
     x = features(m, rot)
-    probs = smooth(blend(prompt, members(prompt, x), scan, sp, m, rot), m, SMOOTH)
+    probs = members(prompt.tensors, prompt.meta, _forward(prompt.tensors, x), x)
+    probs = smooth(blend(prompt.tensors, probs, scan.xyz @ rot.T, m.hull @ rot.T, sp), m, SMOOTH)
     cols = [known.index(p) + 1 if p in known else -1 for p in parts]
     asked = np.stack([probs[:, c] if c >= 0 else np.zeros(sp.count) for c in cols], axis=1)
     full = np.hstack([1.0 - asked.sum(axis=1, keepdims=True), asked])
@@ -332,22 +292,6 @@ def split_instances(prompt: Prompt, sp: Superpoints, pred: np.ndarray, x: np.nda
     least = np.r_[t["least"], 0.0][np.where(lookup[:-1] < len(known), lookup[:-1], len(known))] if "least" in t else None
     size = np.bincount(sp.labels, minlength=sp.count) / max(sp.labels.size, 1)
     return group(sp, pred, same, size, least)
-
-
-# An instance under this share of its part's smallest stored instance scores in proportion
-# (pipeline.instances.size_factor). Dev split seed 0 with the ensemble: mAP50 K=1 44.6 -> 49.0
-# (1.0: 47.6), K=4 56.3 -> 58.2, K=8 49.9 -> 49.5; mIoU unchanged (scores only rank instances).
-SIZE_PRIOR = 0.5
-
-
-def size_prior(prompt: Prompt, part: np.ndarray, share: np.ndarray, parts: Sequence[str]) -> np.ndarray:
-    """(I,) factor on each instance's score (`pipeline.instances.size_factor`), parts by name."""
-    t = prompt.tensors
-    if "size_min" not in t or SIZE_PRIOR <= 0:
-        return np.ones(len(part))
-    known = list(prompt.meta.get("parts", []))
-    least = np.array([t["size_min"][known.index(p)] if p in known else 0.0 for p in parts])
-    return size_factor(part, share, least, SIZE_PRIOR)
 
 
 @dataclass(frozen=True)
@@ -389,11 +333,10 @@ class PrototypeDetector:
             sizes = [typical_sizes(_remap(sh, parts), np.asarray(sh.ins), len(parts)) for sh in labeled]
             tensors["least"] = np.array([LEAST * min((f for s in sizes for f in s[j]), default=0.0) for j in range(len(parts))], np.float32)
         if len(labeled) <= TRANSFER_SHAPES:
-            tensors.update(transfer_tensors(labeled, parts, self.seed))
+            tensors.update(shape_references([(sh.xyz, _remap(sh, parts), sh.ins, getattr(sh, "confirmed", None)) for sh in labeled], self.seed))
         tensors["size_min"] = smallest_instances([(_remap(sh, parts), sh.ins) for sh in labeled], len(parts))
-        if MEMBERS[1] > 0:
-            tensors.update(fit_knn((x - tensors["mean"]) / tensors["std"], y, w, self.seed))
-        gbm = fit_gbm(x, y, w, len(parts) + 1, self.seed) if MEMBERS[2] > 0 else None
+        tensors.update(fit_knn((x - tensors["mean"]) / tensors["std"], y, w, self.seed))
+        gbm = fit_gbm(x, y, w, len(parts) + 1, self.seed)
         rows = np.random.default_rng(self.seed).permutation(len(x))[:ORIENT_ROWS]
         tensors["orient_x"] = ((x[rows][:, ORIENT_COLUMNS] - tensors["mean"][ORIENT_COLUMNS]) / tensors["std"][ORIENT_COLUMNS]).astype(np.float32)
         tensors["axes"] = np.stack([a[3] for a in samples[:4]]).astype(np.float32)
