@@ -7,7 +7,8 @@ its size and PCA shape, its normals, and what its neighbours look like (no color
 belongs to one object, not to the part, and with a few shapes the classifier learned "the lid is
 red": held-out mIoU over 1-6 shots on ../shared/data/fused rose from 0.26 to 0.74 on Bottle,
 0.31 to 0.40 on Refrigerator, 0.32 to 0.42 on StorageFurniture, 0.29 to 0.32 on Table);
-a small seeded numpy MLP (with an "other" class) labels it. Same-part adjacent superpoints form 3D
+a small seeded numpy MLP (with an "other" class), kNN and LightGBM label it together
+(`pipeline.ensemble`; with one or two stored shapes also label transfer, `pipeline.transfer`). Same-part adjacent superpoints form 3D
 instances. `segment` hands that 3D segmentation to `pipeline.scene.propose` directly; `detect`
 also gives one 2D box per instance and view (the box of its visible points), for the app's boxes,
 the COCO export and `partslip eval`'s lifting comparisons.
@@ -270,8 +271,8 @@ def predict(prompt: Prompt, scan: Scan, sp: Superpoints, parts: Sequence[str]) -
 def split_instances(prompt: Prompt, sp: Superpoints, pred: np.ndarray, x: np.ndarray, parts: Sequence[str], scan: Scan | None = None) -> np.ndarray:
     """(S,) instance ids: same-part superpoints grouped by the prompt's edge classifier (when it
     learned one: the stored shapes had adjacent instances of one part), else connected where they
-    touch along more than a seam (`pipeline.instances.contact`, with the scan), fragments under
-    LEAST of the part's smallest stored instance joining their neighbour."""
+    touch along more than a seam (`pipeline.instances.contact`, given the scan; fragments join a
+    neighbour only with CONTACT_LEAST > 0)."""
     t = prompt.tensors
     if "edge_w0" not in t or not sp.edges.size:
         if scan is None or CONTACT_CUT <= 0 or not sp.edges.size or "size_min" not in t:
