@@ -80,3 +80,22 @@ def test_fragments_score_below_whole_instances():
     part = np.array([j, j, -1])
     f = size_prior(prompt, part, np.array([least[j], least[j] * 0.05, 0.01]), chair.parts)
     assert f[0] == 1.0 and f[1] < 0.2 and f[2] == 1.0
+
+
+def test_contact_is_weak_across_a_seam_and_strong_within_a_part():
+    """Two doors side by side with a 1 cm seam: superpoint edges across the seam carry few kNN
+    pairs (`pipeline.instances.contact`), edges within one door many."""
+    from pipeline.instances import contact
+    from tests.test_prototype import two_doors
+
+    scan = two_doors(0, points=6000)
+    sp = compute_superpoints(scan)
+    strength = contact(scan.xyz, sp)
+    ins = np.where(scan.sem >= 0, scan.ins, -1)
+    key = np.array([np.bincount(ins[sp.labels == s] + 1).argmax() - 1 for s in range(sp.count)])
+    e = sp.edges
+    door = (key[e[:, 0]] >= 0) & (key[e[:, 1]] >= 0)
+    across = door & (key[e[:, 0]] != key[e[:, 1]])
+    within = door & (key[e[:, 0]] == key[e[:, 1]])
+    assert within.any() and across.any() and strength.shape == (len(e),) and ((strength >= 0) & (strength <= 1)).all()
+    assert np.median(strength[across]) < np.median(strength[within])

@@ -295,6 +295,23 @@ def split_instances(prompt: Prompt, sp: Superpoints, pred: np.ndarray, x: np.nda
     return group(sp, pred, same, size, least)
 
 
+_HANDED: list = [None]  # (scene, prompt, parts, result) of the last `detect`, for the `segment` after it
+
+
+def labeled_instances(prompt: Prompt, scene: Scene, parts: tuple[str, ...], keep: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`predict` and `split_instances` on the scene. Propose calls `detect` (boxes, keep=True:
+    the result is handed on) and then `segment` (labels, keep=False: it takes the handed result
+    when it is for the same scene, prompt and parts, once), so each Propose labels once."""
+    last, _HANDED[0] = _HANDED[0], None
+    if not keep and last is not None and last[0] is scene and last[1] is prompt and last[2] == parts:
+        return last[3]
+    pred, conf, x = predict(prompt, scene.scan, scene.superpoints, parts)
+    result = (pred, conf, split_instances(prompt, scene.superpoints, pred, x, parts, scene.scan))
+    if keep:
+        _HANDED[0] = (scene, prompt, parts, result)  # one tuple: another thread sees all or nothing
+    return result
+
+
 @dataclass(frozen=True)
 class PrototypeDetector:
     spec: str = SPEC
@@ -413,8 +430,7 @@ class PrototypeDetector:
         sp = scene.superpoints
         if sp.count == 0 or not parts:
             return Detections.empty(parts)
-        pred, conf, x = predict(prompt, scene.scan, sp, parts)
-        inst = split_instances(prompt, sp, pred, x, parts, scene.scan)
+        pred, conf, inst = labeled_instances(prompt, scene, parts, keep=True)
         return instance_detections(scene, sp, inst, pred, conf, parts)
 
     def segment(self, scene: Scene, parts: Sequence[str], prompt: Prompt | None = None) -> Segmentation:
@@ -430,8 +446,7 @@ class PrototypeDetector:
         if sp.count == 0 or not parts:
             empty = np.zeros(0, np.int32)
             return Segmentation(np.full(n, -1, np.int32), np.full(n, -1, np.int32), empty, empty.astype(np.float32), parts)
-        pred, conf, x = predict(prompt, scene.scan, sp, parts)
-        inst = split_instances(prompt, sp, pred, x, parts, scene.scan)
+        pred, conf, inst = labeled_instances(prompt, scene, parts, keep=False)
         count = int(inst.max()) + 1 if inst.size else 0
         size = np.bincount(sp.labels, minlength=sp.count).astype(np.float64)
         labeled = inst >= 0
