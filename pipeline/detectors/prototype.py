@@ -7,7 +7,8 @@ its size and PCA shape, its normals, and what its neighbours look like (no color
 belongs to one object, not to the part, and with a few shapes the classifier learned "the lid is
 red": held-out mIoU over 1-6 shots on ../shared/data/fused rose from 0.26 to 0.74 on Bottle,
 0.31 to 0.40 on Refrigerator, 0.32 to 0.42 on StorageFurniture, 0.29 to 0.32 on Table);
-a small seeded numpy MLP (with an "other" class) labels it. Same-part adjacent superpoints form 3D
+a small seeded numpy MLP (with an "other" class), kNN and LightGBM label it together
+(`pipeline.ensemble`; with one or two stored shapes also label transfer, `pipeline.transfer`). Same-part adjacent superpoints form 3D
 instances. `segment` hands that 3D segmentation to `pipeline.scene.propose` directly; `detect`
 also gives one 2D box per instance and view (the box of its visible points), for the app's boxes,
 the COCO export and `partslip eval`'s lifting comparisons.
@@ -32,9 +33,11 @@ from scipy.sparse.csgraph import connected_components
 from pipeline.detections import Detections
 from pipeline.detectors.base import Progress, Prompt
 from pipeline.errors import DetectorError
+from pipeline.ensemble import TRANSFER_SHAPES, blend, fit_gbm, fit_knn, members, size_prior
 from pipeline.features import Moments, features, moments
-from pipeline.instances import LEAST, edge_features, edge_samples, group, instance_targets, typical_sizes
+from pipeline.instances import LEAST, contact, edge_features, edge_samples, group, instance_targets, smallest_instances, typical_sizes
 from pipeline.segmentation import Segmentation
+from pipeline.transfer import shape_references
 from pipeline.superpoints import Superpoints, compute_superpoints, majority
 
 if TYPE_CHECKING:
@@ -137,11 +140,19 @@ def cached_samples(shape: Scan, parts: Sequence[str]) -> tuple[np.ndarray, ...]:
     if key in _SAMPLES:
         _SAMPLES.move_to_end(key)
         return _SAMPLES[key]
-    value = shape_samples(shape, compute_superpoints(shape), parts)
+    value = shape_samples(shape, shape_superpoints(shape), parts)
     _SAMPLES[key] = value
     while len(_SAMPLES) > CACHE_SHAPES:
         _SAMPLES.popitem(last=False)
     return value
+
+
+def shape_superpoints(shape: Scan) -> Superpoints:
+    """The superpoints the store kept for a stored shape at push time, else computed."""
+    kept = getattr(shape, "superpoints", None)
+    if kept is not None and kept.labels.shape == (shape.n,):
+        return kept
+    return compute_superpoints(shape)
 
 
 def _forward(tensors: dict[str, np.ndarray], x: np.ndarray) -> np.ndarray:
@@ -208,7 +219,9 @@ def orient(tensors: dict[str, np.ndarray], m: Moments) -> tuple[np.ndarray, floa
 # Each superpoint's class probabilities averaged with its neighbours' (weight 1): stray
 # one-superpoint parts vanish. Measured on the dev split, K=8 seed 0: mAP50 32.0 -> 48.5
 # (Bottle 60 -> 100, StorageFurniture 21 -> 29, Table 15 -> 17), mIoU 51.7 -> 51.9.
-SMOOTH = 1.0
+# Weight 0.5 instead of 1 (with the ensemble below), dev split seed 0: mAP50 K=4 46.4 -> 51.1,
+# K=8 48.5 -> 50.3, K=1 39.3 -> 37.7; mIoU within 0.5 (2.0 was worse everywhere: K=8 43.4 mAP50).
+SMOOTH = 0.5
 
 
 def smooth(probs: np.ndarray, m: Moments, beta: float) -> np.ndarray:
@@ -219,6 +232,15 @@ def smooth(probs: np.ndarray, m: Moments, beta: float) -> np.ndarray:
     wsum = np.asarray(adj.sum(axis=1)).ravel()
     around = np.where(wsum[:, None] > 0, adj @ probs / np.maximum(wsum, 1e-12)[:, None], probs)
     return (probs + beta * around) / (1 + beta)
+
+
+# Same-part superpoints touching only along a seam are not joined (pipeline.instances.contact).
+# With the true parts it separates doors (StorageFurniture mAP50 44.9 -> 57.9); with predicted
+# parts it measured about nothing (dev split seed 0: K=1 49.0 -> 48.7, K=4 on Box, Cart, Oven,
+# StorageFurniture, Table 53.3 -> 53.3) for ~0.1 s CPU per proposal. Absorbing fragments under
+# CONTACT_LEAST of the smallest stored instance undid every cut on predicted doors (0.5; 0.1 = 0).
+CONTACT_CUT = 0.04
+CONTACT_LEAST = 0.0
 
 
 def classify(prompt: Prompt, scan: Scan, sp: Superpoints, parts: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
@@ -238,19 +260,30 @@ def predict(prompt: Prompt, scan: Scan, sp: Superpoints, parts: Sequence[str]) -
     m = moments(scan, sp)
     rot, _ = orient(prompt.tensors, m)
     x = features(m, rot)
-    probs = smooth(_forward(prompt.tensors, x), m, SMOOTH)
+    probs = members(prompt.tensors, prompt.meta, _forward(prompt.tensors, x), x)
+    probs = smooth(blend(prompt.tensors, probs, scan.xyz @ rot.T, m.hull @ rot.T, sp), m, SMOOTH)
     cols = [known.index(p) + 1 if p in known else -1 for p in parts]
     asked = np.stack([probs[:, c] if c >= 0 else np.zeros(sp.count) for c in cols], axis=1)
     full = np.hstack([1.0 - asked.sum(axis=1, keepdims=True), asked])
     return full.argmax(axis=1) - 1, full.max(axis=1), x
 
 
-def split_instances(prompt: Prompt, sp: Superpoints, pred: np.ndarray, x: np.ndarray, parts: Sequence[str]) -> np.ndarray:
+def split_instances(prompt: Prompt, sp: Superpoints, pred: np.ndarray, x: np.ndarray, parts: Sequence[str], scan: Scan | None = None) -> np.ndarray:
     """(S,) instance ids: same-part superpoints grouped by the prompt's edge classifier (when it
-    learned one: the stored shapes had adjacent instances of one part), else connected."""
+    learned one: the stored shapes had adjacent instances of one part), else connected where they
+    touch along more than a seam (`pipeline.instances.contact`, given the scan; fragments join a
+    neighbour only with CONTACT_LEAST > 0)."""
     t = prompt.tensors
     if "edge_w0" not in t or not sp.edges.size:
-        return group(sp, pred)
+        if scan is None or CONTACT_CUT <= 0 or not sp.edges.size or "size_min" not in t:
+            return group(sp, pred)
+        same = np.where(contact(scan.xyz, sp) >= CONTACT_CUT, 1.0, 0.01)
+        known = list(prompt.meta.get("parts", []))
+        if CONTACT_LEAST <= 0:
+            return group(sp, pred, same)
+        least = CONTACT_LEAST * np.array([t["size_min"][known.index(p)] if p in known else 0.0 for p in parts])
+        size = np.bincount(sp.labels, minlength=sp.count) / max(sp.labels.size, 1)
+        return group(sp, pred, same, size, least)
     known = list(prompt.meta.get("parts", []))
     lookup = np.array([known.index(p) if p in known else len(known) for p in parts] + [len(known)])
     part = lookup[np.where(pred >= 0, pred, len(parts))]
@@ -260,6 +293,23 @@ def split_instances(prompt: Prompt, sp: Superpoints, pred: np.ndarray, x: np.nda
     least = np.r_[t["least"], 0.0][np.where(lookup[:-1] < len(known), lookup[:-1], len(known))] if "least" in t else None
     size = np.bincount(sp.labels, minlength=sp.count) / max(sp.labels.size, 1)
     return group(sp, pred, same, size, least)
+
+
+_HANDED: list = [None]  # (scene, prompt, parts, result) of the last `detect`, for the `segment` after it
+
+
+def labeled_instances(prompt: Prompt, scene: Scene, parts: tuple[str, ...], keep: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`predict` and `split_instances` on the scene. Propose calls `detect` (boxes, keep=True:
+    the result is handed on) and then `segment` (labels, keep=False: it takes the handed result
+    when it is for the same scene, prompt and parts, once), so each Propose labels once."""
+    last, _HANDED[0] = _HANDED[0], None
+    if not keep and last is not None and last[0] is scene and last[1] is prompt and last[2] == parts:
+        return last[3]
+    pred, conf, x = predict(prompt, scene.scan, scene.superpoints, parts)
+    result = (pred, conf, split_instances(prompt, scene.superpoints, pred, x, parts, scene.scan))
+    if keep:
+        _HANDED[0] = (scene, prompt, parts, result)  # one tuple: another thread sees all or nothing
+    return result
 
 
 @dataclass(frozen=True)
@@ -300,6 +350,11 @@ class PrototypeDetector:
             tensors.update({f"edge_{k}": v for k, v in edge.items()})
             sizes = [typical_sizes(_remap(sh, parts), np.asarray(sh.ins), len(parts)) for sh in labeled]
             tensors["least"] = np.array([LEAST * min((f for s in sizes for f in s[j]), default=0.0) for j in range(len(parts))], np.float32)
+        if len(labeled) <= TRANSFER_SHAPES:
+            tensors.update(shape_references([(sh.xyz, _remap(sh, parts), sh.ins, getattr(sh, "confirmed", None)) for sh in labeled], self.seed))
+        tensors["size_min"] = smallest_instances([(_remap(sh, parts), sh.ins) for sh in labeled], len(parts))
+        tensors.update(fit_knn((x - tensors["mean"]) / tensors["std"], y, w, self.seed))
+        gbm = fit_gbm(x, y, w, len(parts) + 1, self.seed)
         rows = np.random.default_rng(self.seed).permutation(len(x))[:ORIENT_ROWS]
         tensors["orient_x"] = ((x[rows][:, ORIENT_COLUMNS] - tensors["mean"][ORIENT_COLUMNS]) / tensors["std"][ORIENT_COLUMNS]).astype(np.float32)
         tensors["axes"] = np.stack([a[3] for a in samples[:4]]).astype(np.float32)
@@ -316,6 +371,8 @@ class PrototypeDetector:
             "seconds": time.perf_counter() - start,
             "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
+        if gbm:
+            meta["gbm"] = gbm
         return Prompt(tensors=tensors, meta=meta)
 
     def _fit(
@@ -373,8 +430,7 @@ class PrototypeDetector:
         sp = scene.superpoints
         if sp.count == 0 or not parts:
             return Detections.empty(parts)
-        pred, conf, x = predict(prompt, scene.scan, sp, parts)
-        inst = split_instances(prompt, sp, pred, x, parts)
+        pred, conf, inst = labeled_instances(prompt, scene, parts, keep=True)
         return instance_detections(scene, sp, inst, pred, conf, parts)
 
     def segment(self, scene: Scene, parts: Sequence[str], prompt: Prompt | None = None) -> Segmentation:
@@ -390,8 +446,7 @@ class PrototypeDetector:
         if sp.count == 0 or not parts:
             empty = np.zeros(0, np.int32)
             return Segmentation(np.full(n, -1, np.int32), np.full(n, -1, np.int32), empty, empty.astype(np.float32), parts)
-        pred, conf, x = predict(prompt, scene.scan, sp, parts)
-        inst = split_instances(prompt, sp, pred, x, parts)
+        pred, conf, inst = labeled_instances(prompt, scene, parts, keep=False)
         count = int(inst.max()) + 1 if inst.size else 0
         size = np.bincount(sp.labels, minlength=sp.count).astype(np.float64)
         labeled = inst >= 0
@@ -399,6 +454,7 @@ class PrototypeDetector:
         part[inst[labeled]] = pred[labeled]
         mass = np.bincount(inst[labeled], weights=size[labeled], minlength=count)
         score = np.bincount(inst[labeled], weights=(conf * size)[labeled], minlength=count) / np.maximum(mass, 1)
+        score = score * size_prior(prompt, part, mass / max(n, 1), parts)
         return Segmentation(
             sem=pred[sp.labels].astype(np.int32),
             ins=inst[sp.labels].astype(np.int32),
