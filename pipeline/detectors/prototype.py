@@ -173,6 +173,17 @@ def scan_axes(m: Moments) -> np.ndarray:
     return axes
 
 
+def scan_frames(m: Moments) -> list[np.ndarray]:
+    """The scan's Manhattan frames (`pipeline.orientation.manhattan_frames`) from its superpoints'
+    plane normals (no file normals needed), leaving out a frame the scan is already aligned with
+    (within 5 degrees: the 24 axis rotations cover it exactly)."""
+    from pipeline.orientation import _axis_distance, manhattan_frames
+
+    val, vec = np.linalg.eigh(m.cov)
+    flat = np.clip(1.0 - val[:, 0] / np.maximum(val[:, 1], 1e-12), 0, 1)
+    return [f for f in manhattan_frames(vec[:, :, 0], m.count * flat) if _axis_distance(f, np.eye(3)) > 5.0]
+
+
 def orient(tensors: dict[str, np.ndarray], m: Moments) -> tuple[np.ndarray, float]:
     """The rotation R that brings the scan into the stored shapes' frame, and its score.
 
@@ -190,7 +201,7 @@ def orient(tensors: dict[str, np.ndarray], m: Moments) -> tuple[np.ndarray, floa
     mu, sd = tensors["mean"][ORIENT_COLUMNS], tensors["std"][ORIENT_COLUMNS]
     own = scan_axes(m)
     cands = [np.eye(3)[None], CUBE] + [np.einsum("ji,cjk,kl->cil", axes, CUBE, own) for axes in tensors["axes"][:ORIENT_SHAPES]]
-    cands = np.concatenate(cands)
+    cands = np.concatenate(cands + [CUBE @ frame for frame in scan_frames(m)])
     weight = np.sqrt(m.count)
     weight = weight / weight.sum()
     ref_sq = (ref * ref).sum(axis=1)
