@@ -7,10 +7,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from pipeline.canonical import CUBE, rotations24
+from pipeline.canonical import CUBE, angle_between, rotations24
 from pipeline.demo import generate
-from pipeline.detectors.prototype import PrototypeDetector, classify, orient
+from pipeline.detectors.prototype import PrototypeDetector, classify, orient, scan_frames
 from pipeline.features import features, moments
+from pipeline.orientation import manhattan_frames
 from pipeline.superpoints import compute_superpoints
 from tests.copies import Z_UP, copy_arrays, random_rotation
 
@@ -24,7 +25,7 @@ def rotated(scan, rot):
 @pytest.fixture(scope="module")
 def kettles():
     train = [generate("Kettle", seed=s, points=POINTS) for s in (0, 1, 2)]
-    prompt = PrototypeDetector(epochs=150).tune(train, train[0].parts)
+    prompt = PrototypeDetector(epochs=150, augment=0).tune(train, train[0].parts)
     test = generate("Kettle", seed=5, points=POINTS)
     return prompt, test, compute_superpoints(test)
 
@@ -68,3 +69,48 @@ def test_labels_hold_up_on_a_z_up_copy(kettles):
     lying = classify(prompt, copy, sp, test.parts)[0][sp.labels]
     a, b = (upright[labeled] == test.sem[labeled]).mean(), (lying[labeled] == test.sem[labeled]).mean()
     assert b > a - 0.05, f"z-up: {b:.2f} of labeled points right against {a:.2f} upright"
+
+
+@pytest.fixture(scope="module")
+def cabinets():
+    train = [generate("StorageFurniture", seed=s, points=POINTS) for s in (0, 1, 2)]
+    prompt = PrototypeDetector(epochs=150, augment=0).tune(train, train[0].parts)
+    test = generate("StorageFurniture", seed=6, points=POINTS)
+    return prompt, test, compute_superpoints(test)
+
+
+@pytest.mark.parametrize("seed", [3, 4, 5])
+def test_the_manhattan_frame_of_a_rotated_cabinet_is_exact_without_normals(cabinets, seed):
+    _, test, sp = cabinets
+    rot = random_rotation(seed)
+    moved = replace(rotated(test, rot), normal=np.zeros_like(test.normal))  # the frame needs no normals
+    frames = scan_frames(moments(moved, sp))
+    # one frame F lines the faces up with the axes: F @ rot is one of the 24 axis rotations
+    error = min(angle_between(c, f @ rot) for f in frames for c in CUBE)
+    assert error < 3, f"the best frame is {error:.1f} degrees off the cabinet's axes"
+
+
+def test_manhattan_frames_of_axis_aligned_faces():
+    rng = np.random.default_rng(0)
+    rot = random_rotation(7)
+    normals = np.eye(3)[rng.integers(0, 3, 300)] * rng.choice([-1.0, 1.0], (300, 1)) + rng.normal(0, 0.05, (300, 3))
+    frame = manhattan_frames(normals @ rot.T, np.ones(300))[0]
+    assert min(angle_between(c, frame @ rot) for c in CUBE) < 2
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_a_rotated_cabinet_is_turned_back_upright_and_front_first(cabinets, seed):
+    prompt, test, sp = cabinets
+    rot = random_rotation(seed)
+    found, _ = orient(prompt.tensors, moments(rotated(test, rot), sp))
+    assert angle_between(np.eye(3), found @ rot) < 5  # up and front both recovered
+
+
+def test_facing_shares_turn_with_the_scan(kettles):
+    from pipeline.detectors.prototype import facing
+
+    _, test, sp = kettles
+    m = moments(test, sp)
+    upright, upside_down = facing(m, np.eye(3)), facing(m, np.diag([1.0, -1.0, -1.0]))
+    assert 0 < upright.sum() <= 1
+    assert upright[2] == pytest.approx(upside_down[3]) and upright[3] == pytest.approx(upside_down[2])  # +y and -y swap

@@ -193,3 +193,25 @@ def test_two_touching_boxes_of_one_part_give_two_instances():
     pred = np.full(scene.superpoints.count, -1)
     pred[np.unique(scene.superpoints.labels[seg.sem == 0])] = 0
     assert len(np.unique(group(scene.superpoints, pred)[pred >= 0])) == 1
+
+
+def test_input_variants_are_the_shape_without_normals_and_at_10k_points():
+    from pipeline.detectors.prototype import VARIANT_POINTS, input_variants
+    from pipeline.scan import estimate_normals
+
+    shape = generate("Table", seed=1, points=2 * VARIANT_POINTS)
+    no_normals, sparse = input_variants(shape)
+    np.testing.assert_array_equal(no_normals.normal, estimate_normals(shape.xyz))
+    np.testing.assert_array_equal(no_normals.sem, shape.sem)
+    assert sparse.n == VARIANT_POINTS and sparse.sem.shape == (VARIANT_POINTS,)
+    rows = {tuple(r) for r in np.c_[shape.xyz, shape.sem, shape.ins].tolist()}
+    assert all(tuple(r) in rows for r in np.c_[sparse.xyz, sparse.sem, sparse.ins].tolist())  # a subset, labels kept
+    assert len(input_variants(generate("Table", seed=1, points=POINTS))) == 1  # too few points to thin
+
+
+def test_augmented_tuning_fits_the_variants_too():
+    train = [generate("Kettle", seed=s, points=3000) for s in (0, 1)]
+    plain = PrototypeDetector(epochs=20, augment=0).tune(train, train[0].parts)
+    augmented = PrototypeDetector(epochs=20).tune(train, train[0].parts)
+    assert augmented.meta["superpoints"] > plain.meta["superpoints"]
+    assert from_spec("augment=0", False) == PrototypeDetector(augment=0)

@@ -105,6 +105,7 @@ def shape_samples(shape: Scan, sp: Superpoints, parts: Sequence[str]) -> tuple[n
     return (
         np.concatenate(views), np.tile(target, 2).astype(np.int64), np.tile(weight, 2).astype(np.float32), scan_axes(m),
         np.concatenate([e[0] for e in edges]), np.concatenate([e[1] for e in edges]),
+        np.stack([facing(m, np.eye(3)), facing(m, np.diag([-1.0, 1.0, 1.0]))]),
     )
 
 
@@ -125,11 +126,31 @@ _SAMPLES: OrderedDict[str, tuple[np.ndarray, ...]] = OrderedDict()
 CACHE_SHAPES = 256  # a category's store; a long-running worker re-tunes on every push
 
 
-def cached_samples(shape: Scan, parts: Sequence[str]) -> tuple[np.ndarray, ...]:
+VARIANT_POINTS = 10_000  # the sparse variant's points
+VARIANT_WEIGHT = 0.5  # a variant's rows against the shape's own
+
+
+def input_variants(shape: Scan) -> list[Scan]:
+    """The shape as other inputs carry it: without normals (the loader's estimated ones) and at
+    VARIANT_POINTS points (when it has at least twice as many). Their superpoints are finer
+    (noisy estimated normals: about 2.5x as many on StorageFurniture) or coarser (10k points:
+    about half as many) than the file's, and a classifier fitted on one granularity only lost
+    7-8 mIoU at K=8 on such copies of the test shapes."""
+    from pipeline.scan import estimate_normals
+
+    out = [replace(shape, normal=estimate_normals(shape.xyz))]
+    if shape.n >= 2 * VARIANT_POINTS:
+        keep = np.sort(np.random.default_rng(0).choice(shape.n, VARIANT_POINTS, replace=False))
+        arrays = {k: getattr(shape, k) for k in ("xyz", "rgb", "normal", "sem", "ins", "confirmed") if getattr(shape, k, None) is not None}
+        out.append(replace(shape, **{k: np.asarray(v)[keep] for k, v in arrays.items()}))
+    return out
+
+
+def cached_samples(shape: Scan, parts: Sequence[str], augment: bool = True) -> tuple[np.ndarray, ...]:
     """`shape_samples` over the shape's superpoints, remembered by content: every push re-tunes
     on the whole store, and recomputing every stored shape's superpoints made each tuning job
     grow by ~4 s per stored shape."""
-    digest = hashlib.sha1(repr(tuple(parts)).encode())
+    digest = hashlib.sha1(repr((tuple(parts), augment)).encode())
     mask = getattr(shape, "confirmed", None)
     for a in (shape.xyz, shape.normal, shape.rgb, shape.sem, shape.ins, mask):
         digest.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
@@ -138,6 +159,11 @@ def cached_samples(shape: Scan, parts: Sequence[str]) -> tuple[np.ndarray, ...]:
         _SAMPLES.move_to_end(key)
         return _SAMPLES[key]
     value = shape_samples(shape, compute_superpoints(shape), parts)
+    if augment:
+        rows = [value[:3]] + [shape_samples(v, compute_superpoints(v), parts)[:3] for v in input_variants(shape)]
+        x, y, w = (np.concatenate(a) for a in zip(*rows))
+        w[len(value[0]):] *= VARIANT_WEIGHT
+        value = (x, y, w, *value[3:])
     _SAMPLES[key] = value
     while len(_SAMPLES) > CACHE_SHAPES:
         _SAMPLES.popitem(last=False)
@@ -184,15 +210,32 @@ def scan_frames(m: Moments) -> list[np.ndarray]:
     return [f for f in manhattan_frames(vec[:, :, 0], m.count * flat) if _axis_distance(f, np.eye(3)) > 5.0]
 
 
+def facing(m: Moments, rot: np.ndarray) -> np.ndarray:
+    """(6,) the share of the scan's points on surfaces facing +x, -x, +y, -y, +z, -z (mean normal
+    within 45 degrees) after `rot`: scans see more of an object's top than of its bottom, so this
+    tells a bottle from the same bottle upside down where the superpoint descriptors hardly do."""
+    n = m.normal @ np.asarray(rot, np.float64).T
+    w = m.count / m.count.sum()
+    return np.stack([w @ (n > 0.7), w @ (n < -0.7)], axis=1).ravel()
+
+
+FACING_NEAREST = 3  # a candidate's facing score: mean distance to this many nearest stored shapes'
+
+
 def orient(tensors: dict[str, np.ndarray], m: Moments) -> tuple[np.ndarray, float]:
     """The rotation R that brings the scan into the stored shapes' frame, and its score.
 
-    Candidates: the 24 axis-aligned rotations (z-up and other exports) and the 24 per stored
-    shape that map the scan's principal axes onto that shape's (any rotation). Each is scored by
+    Candidates: the 24 axis-aligned rotations (z-up and other exports), the 24 per stored
+    shape that map the scan's principal axes onto that shape's, and the 24 per Manhattan frame
+    of the scan (`scan_frames`: any rotation, lined up exactly with the scan's flat faces; the
+    principal axes alone were 10-25 degrees off on cabinets and tables). Each is scored by
     how far the scan's superpoint descriptors under it lie from the stored shapes' (size-weighted
     mean distance to the nearest stored superpoint): only the right frame puts lids on top and
-    handles on fronts like the stored shapes. The scan keeps its own frame unless another
-    rotation scores clearly better (ORIENT_MARGIN)."""
+    handles on fronts like the stored shapes; plus how far its `facing` shares lie from the
+    stored shapes' (this turned upside-down bottles back: on the dev split's Bottle test shapes,
+    seeds 0 and 1, the labels of z-up-started candidates were 99.3% right against 82.9%
+    without it). The scan keeps its own frame unless another rotation scores clearly better
+    (ORIENT_MARGIN)."""
     if "orient_x" not in tensors:
         return np.eye(3), 0.0
     from pipeline.canonical import CUBE
@@ -210,8 +253,13 @@ def orient(tensors: dict[str, np.ndarray], m: Moments) -> tuple[np.ndarray, floa
         x = (features(m, rot)[:, ORIENT_COLUMNS] - mu) / sd
         d2 = (x * x).sum(axis=1)[:, None] + ref_sq[None, :] - 2.0 * x @ ref.T
         scores[i] = weight @ np.sqrt(np.maximum(d2.min(axis=1), 0))
+    fit = scores
+    if "facing" in tensors:  # both terms relative to their median over the candidates
+        ref_facing = tensors["facing"].astype(np.float64)
+        face = np.array([np.sort(np.linalg.norm(ref_facing - facing(m, rot), axis=1))[:FACING_NEAREST].mean() for rot in cands])
+        scores = fit / max(np.median(fit), 1e-12) + face / max(np.median(face), 1e-12)
     best = int(np.argmin(scores))
-    if scores[best] >= ORIENT_MARGIN * scores[0]:
+    if fit[best] >= ORIENT_MARGIN * fit[0]:  # the margin on the descriptors' fit alone: a canonical scan keeps its frame as before
         return np.eye(3), float(scores[0])
     return cands[best], float(scores[best])
 
@@ -284,6 +332,9 @@ class PrototypeDetector:
     # 12.4 on Table against 20.1 and 14.2 for connected components (39.3 vs 39.8 even with the
     # true parts): the edges between two doors look like the edges within one.
     edges: int = 0
+    # 1: also fit on each stored shape as scans without normals and with 10k points carry it
+    # (`input_variants`).
+    augment: int = 1
 
     def tune(self, shapes: Sequence[Scan], parts: Sequence[str], progress: Progress | None = None) -> Prompt:
         """Fit the superpoint classifier on labeled shapes (class 0 = other, class j + 1 = parts[j])."""
@@ -295,7 +346,7 @@ class PrototypeDetector:
         for i, shape in enumerate(labeled):
             if progress:
                 progress(0.8 * i / len(labeled), f"superpoints of shape {i + 1}/{len(labeled)}")
-            samples.append(cached_samples(shape, parts))
+            samples.append(cached_samples(shape, parts, bool(self.augment)))
         x, y, w = (np.concatenate(a) for a in list(zip(*samples))[:3])
         if progress:
             progress(0.8, f"fitting the classifier on {len(x)} superpoints")
@@ -314,6 +365,7 @@ class PrototypeDetector:
         rows = np.random.default_rng(self.seed).permutation(len(x))[:ORIENT_ROWS]
         tensors["orient_x"] = ((x[rows][:, ORIENT_COLUMNS] - tensors["mean"][ORIENT_COLUMNS]) / tensors["std"][ORIENT_COLUMNS]).astype(np.float32)
         tensors["axes"] = np.stack([a[3] for a in samples[:4]]).astype(np.float32)
+        tensors["facing"] = np.concatenate([a[6] for a in samples]).astype(np.float32)
         if progress:
             progress(1.0, "done")
         meta = {
@@ -475,7 +527,7 @@ def from_spec(argument: str, allow_download: bool) -> PrototypeDetector:
     options: dict[str, int] = {}
     for item in filter(None, (a.strip() for a in argument.split(","))):
         key, _, value = item.partition("=")
-        if key not in ("hidden", "epochs", "seed", "edges") or not value.isdigit():
-            raise DetectorError(f"prototype:{argument}: unknown option {item!r}; use hidden=N, epochs=N, seed=N or edges=0|1")
+        if key not in ("hidden", "epochs", "seed", "edges", "augment") or not value.isdigit():
+            raise DetectorError(f"prototype:{argument}: unknown option {item!r}; use hidden=N, epochs=N, seed=N, edges=0|1 or augment=0|1")
         options[key] = int(value)
     return PrototypeDetector(**options)
