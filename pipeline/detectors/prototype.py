@@ -127,7 +127,8 @@ CACHE_SHAPES = 256  # a category's store; a long-running worker re-tunes on ever
 
 
 VARIANT_POINTS = 10_000  # the sparse variant's points
-VARIANT_WEIGHT = 0.5  # a variant's rows against the shape's own
+VARIANT_SHARE = 0.5  # variant rows kept (a seeded sample) per row of the shape's own: the fit's cost grows with its rows
+# (16 StorageFurniture shapes, warm: 5.7 s CPU on their own rows, 21.0 s with every variant row)
 
 
 def input_variants(shape: Scan) -> list[Scan]:
@@ -160,10 +161,10 @@ def cached_samples(shape: Scan, parts: Sequence[str], augment: bool = True) -> t
         return _SAMPLES[key]
     value = shape_samples(shape, compute_superpoints(shape), parts)
     if augment:
-        rows = [value[:3]] + [shape_samples(v, compute_superpoints(v), parts)[:3] for v in input_variants(shape)]
-        x, y, w = (np.concatenate(a) for a in zip(*rows))
-        w[len(value[0]):] *= VARIANT_WEIGHT
-        value = (x, y, w, *value[3:])
+        rows = [shape_samples(v, compute_superpoints(v), parts)[:3] for v in input_variants(shape)]
+        vx, vy, vw = (np.concatenate(a) for a in zip(*rows))
+        keep = np.sort(np.random.default_rng(0).permutation(len(vy))[: int(VARIANT_SHARE * len(value[1]))])
+        value = (np.concatenate([value[0], vx[keep]]), np.concatenate([value[1], vy[keep]]), np.concatenate([value[2], vw[keep]]), *value[3:])
     _SAMPLES[key] = value
     while len(_SAMPLES) > CACHE_SHAPES:
         _SAMPLES.popitem(last=False)
