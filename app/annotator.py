@@ -91,8 +91,33 @@ def click_point(xyz: np.ndarray, edges: np.ndarray, error: np.ndarray) -> int:
     outside[inside] = False
     if not outside.any():
         return int(inside[0])
-    dist, _ = cKDTree(xyz[outside]).query(xyz[inside])
-    return int(inside[np.argmax(dist)])
+    return int(inside[_farthest(xyz, edges, inside, outside)])
+
+
+def _farthest(xyz: np.ndarray, edges: np.ndarray, inside: np.ndarray, outside: np.ndarray, batch: int = 512) -> int:
+    """argmax over `inside` of the distance to the nearest `outside` point (the first on ties),
+    exactly, without querying every inside point against every outside one (a region of 40k
+    points took 50 ms a click): the distance to the region's border (outside points joined to it
+    by a kNN edge) bounds it from above, so only points whose bound still beats the best are asked."""
+    cross = outside[edges[:, 0]] != outside[edges[:, 1]]
+    border = np.unique(edges[cross][outside[edges[cross]]])
+    tree = cKDTree(xyz[outside])
+    if not len(border):
+        return int(np.argmax(tree.query(xyz[inside])[0]))
+    bound = cKDTree(xyz[border]).query(xyz[inside])[0]
+    order = np.argsort(-bound, kind="stable")
+    best, best_k = -1.0, -1
+    for start in range(0, len(order), batch):
+        ks = order[start:start + batch]
+        if bound[ks[0]] < best:
+            break
+        dist = tree.query(xyz[inside[ks]])[0]
+        top = float(dist.max())
+        if top >= best:
+            first = int(ks[dist == top].min())
+            best_k = first if top > best else min(best_k, first)
+            best = top
+    return best_k
 
 
 def _best_instance(session, truth: np.ndarray, part: int, claimed: set[int]) -> int | None:
