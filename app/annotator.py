@@ -23,6 +23,9 @@ MAX_CLICKS = 20  # per instance, as AGILE3D's evaluation
 THRESHOLDS = (0.8, 0.85, 0.9)
 JUNK_CLICKS = 3  # negative clicks spent at most on a proposed instance that matches nothing
 JUNK_MIN = 0.002  # a proposed instance under this share of the points is not worth a click
+FRESH_BELOW = 0.0  # a proposed instance this far off (IoU) is not continued: the instance starts fresh
+FRESH_MODE = "new"  # "new": a new instance beside it; "remove": the Remove tool takes it away first (a click)
+JUNK_MODE = "negative"  # "negative": Ctrl-clicks on a junk instance; "remove": the Remove tool (one click)
 
 
 @dataclass
@@ -48,6 +51,11 @@ def annotate_regions(session, gt_sem: np.ndarray, gt_ins: np.ndarray, edges: np.
         part = int(gt_sem[truth][0])
         instance = _best_instance(session, truth, part, claimed)
         ious = [_iou(session.ins == instance, truth) if instance is not None else 0.0]
+        if instance is not None and ious[0] < FRESH_BELOW:
+            if FRESH_MODE == "remove":  # one click (the Remove tool): counted, IoU 0 after it
+                session.remove(instance)
+                ious.append(0.0)
+            instance = None
         while ious[-1] < target and len(ious) <= MAX_CLICKS:
             held = session.ins == instance if instance is not None else np.zeros(len(truth), bool)
             point = click_point(xyz, edges, truth ^ held)
@@ -66,6 +74,11 @@ def annotate_regions(session, gt_sem: np.ndarray, gt_ins: np.ndarray, edges: np.
         out.final_iou.append(round(float(ious[-1]), 4))
     # the instances no ground truth claimed: remove them (negative clicks on each)
     for junk in sorted(set(np.unique(session.ins[session.ins >= 0]).tolist()) - claimed):
+        if JUNK_MODE == "remove":
+            if (session.ins == junk).mean() >= JUNK_MIN:
+                session.remove(junk)
+                out.clicks += 1
+            continue
         for _ in range(JUNK_CLICKS):
             held = session.ins == junk
             if held.mean() < JUNK_MIN:

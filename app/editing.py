@@ -20,8 +20,9 @@ from app.labels import _components, _members, global_instances, majority_labels 
 from pipeline.errors import ScanError
 from pipeline.scan import Scan
 from pipeline.segmentation import Segmentation
-from pipeline.region import RegionCache, compute_levels, negative_region, part_logodds
+from pipeline.region import RegionCache, compute_levels, negative_region, part_logodds, positive_region
 from pipeline.region import region as region_of
+import pipeline.region as region_mod
 from pipeline.superpoints import Superpoints
 
 Recut = Callable[[Scan, float], Superpoints]  # (scan, reg) -> superpoints
@@ -56,6 +57,7 @@ class Seeds:
     base: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     price: float | None = None  # the size price the first click chose (pipeline.region)
     removed: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # negative clicks' regions
+    added: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # further clicks' own regions (region.ADD)
 
 
 def default_recut(scan: Scan, reg: float) -> Superpoints:
@@ -209,20 +211,23 @@ class EditSession:
             neg = old.negative + ((int(point),) if negative else ())
             base = np.zeros(self.scan.n, bool)
             base[old.base] = True
-            other = (self.ins >= 0) & ~held
+            other = ((self.ins >= 0) & ~held) * np.where(self.confirmed, 1.0, region_mod.PROPOSED)
             logodds = None if self.probabilities is None else part_logodds(self.probabilities, part)
             graph, levels = self._regions.get(self.scan, self.levels or [self.superpoints])
-            removed = np.zeros(self.scan.n, bool)
-            removed[old.removed] = True
+            removed = np.zeros(self.scan.n)  # +1: a Ctrl-click's region, kept out; -1: a click's, kept in
+            removed[old.removed], removed[old.added] = 1.0, -1.0
+            add = region_mod.ADD and not negative and old.price is not None
             if negative:
-                removed |= negative_region(graph, levels, np.array([point]), np.array(pos, np.int64))
-            args = (np.array(pos, np.int64), np.array(neg, np.int64), base, other, logodds, old.price, removed, not negative)
+                removed[negative_region(graph, levels, np.array([point]), np.array(pos, np.int64))] = 1.0
+            elif add:
+                removed[positive_region(graph, levels, np.array([point]), np.array(neg, np.int64), other, logodds)] = -1.0
+            args = (np.array(pos, np.int64), np.array(neg, np.int64), base, other, logodds, old.price, removed, not negative and not add)
             mask, price = region_of(graph, levels, *args)
             idx = np.flatnonzero(mask | held)
             sem_new = np.where(mask[idx], part, -1).astype(np.int32)
             ins_new = np.where(mask[idx], instance, -1).astype(np.int32)
             seeds = dict(self.seeds)
-            seeds[instance] = Seeds(pos, neg, old.base, price, np.flatnonzero(removed))
+            seeds[instance] = Seeds(pos, neg, old.base, price, np.flatnonzero(removed > 0), np.flatnonzero(removed < 0))
             self._apply("region", idx, sem_new, ins_new, seeds=seeds)
             return int(instance)
 
@@ -230,6 +235,12 @@ class EditSession:
         with self.lock:
             idx = self.points_of(superpoint_ids)
             self._apply("erase", idx, np.full(len(idx), -1, np.int32), np.full(len(idx), -1, np.int32))
+
+    def remove(self, instance: int) -> None:
+        """Unlabel every point of one instance (one undo step): a wrong proposal gone in one click."""
+        with self.lock:
+            idx = np.flatnonzero(self.ins == instance) if instance >= 0 else np.zeros(0, np.int64)
+            self._apply("remove", idx, np.full(len(idx), -1, np.int32), np.full(len(idx), -1, np.int32))
 
     def merge(self, keep: int, other: int) -> None:
         """Fold instance `other` into `keep` (its part wins)."""

@@ -11,7 +11,7 @@ from app.picking import Camera, pick_ray, select_rect
 from app.state import ClientView
 from pipeline.errors import ScanError
 
-TOOLS = ("region", "paint", "erase", "pick", "merge", "split")  # region: the default click
+TOOLS = ("region", "paint", "erase", "remove", "pick", "merge", "split")  # region: the default click
 
 
 class ToolActions:
@@ -31,6 +31,13 @@ class ToolActions:
         tool = "erase" if erase else view.tool
         if tool == "erase":
             session.erase([sp])
+        elif tool == "remove":  # the whole instance under the click (a wrong proposal) in one click
+            instance = session.instance_at(point)
+            if instance >= 0:
+                session.remove(instance)
+                if view.active_instance == instance:
+                    view.active_instance = None
+                    view.emit("active")
         elif tool == "pick":
             instance = session.instance_at(point)
             if instance >= 0:

@@ -45,6 +45,8 @@ BEND = 1.0  # affinity falls as exp(-BEND * (1 - cos angle)) across a convex ben
 COLOR = 8.0  # ... and as exp(-COLOR * |rgb difference| / 255 / sqrt 3)
 GAP = 2.0  # ... and as exp(-GAP * (d / median d - 1)) beyond the typical point spacing
 OTHER = 4.0  # extra size price (in units of lam) of points held by another instance
+ADD = False  # a further positive click adds its seed's own region (positive_region) instead of a re-solve at lower prices
+PROPOSED = 1.0  # share of OTHER for points another instance holds only as proposed (the user never confirmed them)
 REMOVED = 50.0  # ... and of points in the region of one of the instance's negative clicks
 BASE = 2.0  # size refund (in units of lam) of points the instance held before its clicks
 PROB = 0.3  # a detector's per-point log-odds lower the size price by this share each
@@ -194,6 +196,13 @@ def negative_region(graph: PointGraph, levels: list[Level], negative: np.ndarray
     """(N,) bool: what a Ctrl-click takes away: the region its seed would select on its own (the
     instance's positive seeds kept out), so one click removes a whole wrongly included piece."""
     return region(graph, levels, np.asarray(negative, np.int64), np.asarray(positive, np.int64), refine=False)[0]
+
+
+def positive_region(graph: PointGraph, levels: list[Level], positive: np.ndarray, negative: np.ndarray, other=None, logodds=None) -> np.ndarray:
+    """(N,) bool: what a further click adds to an instance: the region its seed would select on
+    its own (the instance's negative seeds kept out), so a click on a missed piece adds that
+    piece rather than re-solving the whole instance at a lower size price."""
+    return region(graph, levels, np.asarray(positive, np.int64), np.asarray(negative, np.int64), other=other, logodds=logodds, refine=False)[0]
 
 
 def _unaries(lv: Level, lab, s, base, other, logodds, removed=None) -> tuple[np.ndarray, np.ndarray]:

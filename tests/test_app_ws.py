@@ -190,6 +190,26 @@ def test_merge_and_split_instances(studio):
     c.close()
 
 
+def test_remove_tool_unlabels_the_instance_under_the_click(studio):
+    c = connect(studio)
+    s = session_of(studio, c)
+    xyz = s.scan.xyz
+    leg = next(i for i, part in s.instances().items() if s.parts[part] == "leg")
+    p = xyz[s.ins == leg]
+    origin, direction = p[np.argmax(p[:, 2])] + [0, 0, 0.01], np.array([0, 0, -1.0])
+    target = s.instance_at(pick_ray(xyz, origin, direction, next(iter(studio.views.values())).info.point_size))
+    count = int((s.ins == target).sum())
+    assert target >= 0 and count > 0
+    c.set_value("Tool", "remove")
+    c.wait(lambda: next(iter(studio.views.values())).tool == "remove", 5, "remove tool")
+    c.click_scene(origin, direction)
+    c.wait(lambda: (s.ins == target).sum() == 0, 10, "remove")
+    c.click_button("Undo")
+    c.wait(lambda: (s.ins == target).sum() == count, 10, "undo of the remove")
+    c.set_value("Tool", "region")
+    c.close()
+
+
 def test_granularity_recuts_and_keeps_labels(studio):
     c = connect(studio)
     s = session_of(studio, c)

@@ -69,3 +69,17 @@ def test_a_plain_edit_forgets_the_seeds_of_the_instances_it_touches(boxes):
     assert a not in s.seeds
     s.undo()
     assert a in s.seeds
+
+
+def test_remove_unlabels_a_whole_proposed_instance_in_one_undo_step(boxes):
+    scan, box, patch, sp = boxes
+    s = EditSession(scan, sp, parts=("top", "base"))
+    ins = np.where(box == 1, 1, 0).astype(np.int32)  # two proposed instances, one per box
+    s.set_segmentation(Segmentation(ins.copy(), ins, np.array([0, 1], np.int32), np.ones(2, np.float32), ("top", "base")))
+    s.remove(1)
+    assert (s.ins[box == 1] == -1).all() and (s.sem[box == 1] == -1).all() and (s.ins[box == 0] == 0).all()
+    assert s.confirmed_mask()[box == 1].all() and not s.confirmed_mask()[box == 0].any()  # the user said: nothing here
+    assert s.undo() and (s.ins[box == 1] == 1).all() and not s.confirmed_mask().any()
+    version = s.version
+    s.remove(-1)  # no instance under the click: no change, no undo step
+    assert s.version == version

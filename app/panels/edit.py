@@ -25,7 +25,8 @@ def build(controller, view) -> None:
         g["help"] = gui.add_markdown(
             "**Region** (default): click = the whole instance of the active part under the click; more clicks add to it;"
             " Ctrl+click = take the region under the click out of it. *New instance* starts the next one."
-            " **Paint**: click = one superpoint, Ctrl+click = erase it. Shift+drag: a rectangle."
+            " **Paint**: click = one superpoint, Ctrl+click = erase it. **Remove**: click = unlabel the whole instance"
+            " under it (a wrong proposal). Shift+drag: a rectangle."
         )
         g["undo"] = gui.add_button("Undo", icon=viser.Icon.ARROW_BACK_UP, disabled=True)
         g["redo"] = gui.add_button("Redo", icon=viser.Icon.ARROW_FORWARD_UP, disabled=True)
