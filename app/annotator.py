@@ -23,9 +23,9 @@ MAX_CLICKS = 20  # per instance, as AGILE3D's evaluation
 THRESHOLDS = (0.8, 0.85, 0.9)
 JUNK_CLICKS = 3  # negative clicks spent at most on a proposed instance that matches nothing
 JUNK_MIN = 0.002  # a proposed instance under this share of the points is not worth a click
-FRESH_BELOW = 0.0  # a proposed instance this far off (IoU) is not continued: the instance starts fresh
+FRESH_BELOW = 0.5  # a proposed instance this far off (IoU) is not continued: the instance starts fresh
 FRESH_MODE = "new"  # "new": a new instance beside it; "remove": the Remove tool takes it away first (a click)
-JUNK_MODE = "negative"  # "negative": Ctrl-clicks on a junk instance; "remove": the Remove tool (one click)
+JUNK_MODE = "remove"  # "negative": Ctrl-clicks on a junk instance; "remove": the Remove tool (one click)
 
 
 @dataclass

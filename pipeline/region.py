@@ -45,8 +45,11 @@ BEND = 1.0  # affinity falls as exp(-BEND * (1 - cos angle)) across a convex ben
 COLOR = 8.0  # ... and as exp(-COLOR * |rgb difference| / 255 / sqrt 3)
 GAP = 2.0  # ... and as exp(-GAP * (d / median d - 1)) beyond the typical point spacing
 OTHER = 4.0  # extra size price (in units of lam) of points held by another instance
-ADD = False  # a further positive click adds its seed's own region (positive_region) instead of a re-solve at lower prices
-PROPOSED = 1.0  # share of OTHER for points another instance holds only as proposed (the user never confirmed them)
+ADD = True  # a further positive click adds its seed's own region (positive_region) instead of a re-solve at lower prices
+MAX_SHARE = 0.75  # regions over this share of the scan's points are the object, not a part (a flush drawer's click took 91%)
+FIX_REMOVED = True  # the point-level border keeps out what a Ctrl-click's region and the cut left out
+NEG_WITHIN = False  # a Ctrl-click's region is looked for inside the instance (its outside kept out)
+PROPOSED = 0.25  # share of OTHER for points another instance holds only as proposed (the user never confirmed them)
 REMOVED = 50.0  # ... and of points in the region of one of the instance's negative clicks
 BASE = 2.0  # size refund (in units of lam) of points the instance held before its clicks
 PROB = 0.3  # a detector's per-point log-odds lower the size price by this share each
@@ -188,7 +191,10 @@ def region(
         inside = solve(chosen, pos_sp, neg_sp, price * grow - keep)
     mask = inside[lab]
     if refine:
-        mask = refine_points(graph, chosen, inside, mask, positive, negative)
+        held_out = None
+        if FIX_REMOVED and removed is not None:
+            held_out = np.flatnonzero((removed > 0) & ~mask)  # a Ctrl-click's region the cut left out stays out
+        mask = refine_points(graph, chosen, inside, mask, positive, negative if held_out is None else np.union1d(negative, held_out))
     return mask, float(price)
 
 
@@ -250,7 +256,9 @@ def _most_stable(lv: Level, pos_sp, neg_sp, grow, keep, solve, prices) -> tuple[
     everything = np.ones(lv.count, bool)
     everything[neg_sp] = False
     ranked = sorted(found.values(), key=lambda item: -len(item[1]))
-    pick = next((r for r in ranked if not (np.array_equal(r[0], seeds_only) or np.array_equal(r[0], everything))), None)
+    most = MAX_SHARE * lv.size.sum()  # a region over this share of the scan is the object, not one of its parts
+    trivial = lambda r: np.array_equal(r[0], seeds_only) or np.array_equal(r[0], everything) or lv.size[r[0]].sum() > most  # noqa: E731
+    pick = next((r for r in ranked if not trivial(r)), None)
     if pick is None:  # nothing between: the smaller of the two
         pick = min(ranked, key=lambda r: r[0].sum())
     return pick[0], float(np.sqrt(min(pick[1]) * max(pick[1])))
