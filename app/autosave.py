@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from pathlib import Path
@@ -9,6 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.atomic import atomic_save_npz
+from pipeline.errors import ScanError
+from pipeline.superpoints import Superpoints
 
 
 class Autosaver:
@@ -57,3 +60,37 @@ class Autosaver:
                 with self._cond:
                     self._busy = False
                     self._cond.notify_all()
+
+
+def state_arrays(session) -> dict[str, np.ndarray]:
+    """What an autosave of an EditSession holds (copies, taken under its lock)."""
+    return {
+        "sem": session.sem.copy(),
+        "ins": session.ins.copy(),
+        "superpoints": session.superpoints.labels.copy(),
+        "edges": session.superpoints.edges.copy(),
+        "reg": np.float64(session.reg),
+        "parts": np.array(json.dumps(list(session.parts))),
+        "n": np.int64(session.scan.n),
+        "confirmed": session.confirmed.copy(),
+    }
+
+
+def restore(session, path: Path) -> None:
+    """Give an EditSession the autosaved labels when they belong to its scan (same point count)."""
+    from app.labels import _members
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if int(z["n"]) != session.scan.n:
+                return
+            session.sem = z["sem"].astype(np.int32)
+            session.ins = z["ins"].astype(np.int32)
+            session.parts = tuple(json.loads(str(z["parts"])))
+            session.superpoints = Superpoints(z["superpoints"].astype(np.int32), z["edges"].astype(np.int32))
+            session.reg = float(z["reg"])
+            if "confirmed" in z.files:
+                session.confirmed = z["confirmed"].astype(bool)
+    except (OSError, KeyError, ValueError) as exc:
+        raise ScanError(f"{path}: the autosave cannot be read ({exc}); delete it to start over") from exc
+    session._sp_index = _members(session.superpoints.labels)

@@ -7,14 +7,13 @@ on one scan share one session), records a reversible change and schedules an aut
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
-from app.autosave import Autosaver
+from app.autosave import Autosaver, restore, state_arrays
 from app.session_lock import SessionLock
 from app.labels import _components, _members, global_instances, majority_labels  # noqa: F401 (re-exported)
 from pipeline.errors import ScanError
@@ -105,7 +104,7 @@ class EditSession:
         self._autosave = Autosaver(Path(autosave_path)) if autosave_path else None
         self._sp_index = _members(superpoints.labels)
         if self._autosave is not None and self._autosave.path.exists():
-            self._restore(self._autosave.path)
+            restore(self, self._autosave.path)
 
     # ----- reading -----
     def snapshot(self) -> tuple[np.ndarray, np.ndarray, tuple[str, ...], np.ndarray, int]:
@@ -412,38 +411,9 @@ class EditSession:
     def _changed(self) -> None:
         if self._autosave is not None:
             with self.lock:
-                self._autosave.schedule(self._state_arrays())
+                self._autosave.schedule(state_arrays(self))
         listeners = list(self._listeners)
         self.lock.after_release(lambda: [listener(self) for listener in listeners])
-
-    def _state_arrays(self) -> dict[str, np.ndarray]:
-        return {
-            "sem": self.sem.copy(),
-            "ins": self.ins.copy(),
-            "superpoints": self.superpoints.labels.copy(),
-            "edges": self.superpoints.edges.copy(),
-            "reg": np.float64(self.reg),
-            "parts": np.array(json.dumps(list(self.parts))),
-            "n": np.int64(self.scan.n),
-            "confirmed": self.confirmed.copy(),
-        }
-
-    def _restore(self, path: Path) -> None:
-        """Take the autosaved labels when they belong to this scan (same point count)."""
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                if int(z["n"]) != self.scan.n:
-                    return
-                self.sem = z["sem"].astype(np.int32)
-                self.ins = z["ins"].astype(np.int32)
-                self.parts = tuple(json.loads(str(z["parts"])))
-                self.superpoints = Superpoints(z["superpoints"].astype(np.int32), z["edges"].astype(np.int32))
-                self.reg = float(z["reg"])
-                if "confirmed" in z.files:
-                    self.confirmed = z["confirmed"].astype(bool)
-        except (OSError, KeyError, ValueError) as exc:
-            raise ScanError(f"{path}: the autosave cannot be read ({exc}); delete it to start over") from exc
-        self._sp_index = _members(self.superpoints.labels)
 
 
 from app.registry import SessionRegistry  # noqa: E402,F401 (re-exported: the app and tests import it from here)
