@@ -66,3 +66,30 @@ def test_simulate_reports_per_instance_numbers_with_and_without_the_store(tmp_pa
     assert first["stored"] == "0" and first["instances"] == rows[0]["instances"]
     assert first["clicks_per_instance"] == pytest.approx(rows[0]["clicks"] / rows[0]["instances"], abs=1e-3)
     assert 0 <= first["iou1"] <= 1 and first["noc80"] <= first["noc90"] <= annotator.MAX_CLICKS
+
+
+def test_a_proposed_instance_that_matches_nothing_goes_in_one_remove_click(chair):
+    scan, sp, edges = chair
+    sem, ins = global_instances(scan.sem, scan.ins)
+    session = EditSession(scan, sp, parts=scan.parts, labels=(sem, ins))  # the proposal: every part right ...
+    back = sem == scan.parts.index("back")
+    gt_sem, gt_ins = global_instances(np.where(back, -1, scan.sem), np.where(back, -1, scan.ins))  # ... but no back
+    out = annotator.annotate_regions(session, gt_sem, gt_ins, edges)
+    assert out.clicks == 1 and sum(out.instance_clicks) == 0  # one Remove click, no instance touched
+    assert (session.ins[back] == -1).all() and (session.ins[~back] >= 0).all()
+
+
+def test_a_mostly_wrong_proposed_instance_is_not_continued(chair):
+    scan, sp, edges = chair
+    sem, ins = global_instances(scan.sem, scan.ins)
+    back = np.flatnonzero(sem == scan.parts.index("back"))
+    proposed = ins.copy()
+    wrong = back[scan.xyz[back, 1] > np.quantile(scan.xyz[back, 1], 0.3)]  # 70% of the back left unlabeled
+    proposed[wrong] = -1
+    session = EditSession(scan, sp, parts=scan.parts, labels=(np.where(proposed >= 0, sem, -1), proposed))
+    old = int(proposed[back[0]] if proposed[back[0]] >= 0 else proposed[back][proposed[back] >= 0][0])
+    assert annotator.FRESH_BELOW > 0.3
+    out = annotator.annotate_regions(session, sem, ins, edges)
+    now = np.bincount(session.ins[back][session.ins[back] >= 0]).argmax()
+    assert now != old  # a new instance, not the proposal's
+    assert min(out.final_iou) >= annotator.TARGET_IOU

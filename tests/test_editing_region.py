@@ -83,3 +83,41 @@ def test_remove_unlabels_a_whole_proposed_instance_in_one_undo_step(boxes):
     version = s.version
     s.remove(-1)  # no instance under the click: no change, no undo step
     assert s.version == version
+
+
+def test_points_of_other_instances_cost_less_while_only_proposed(boxes, monkeypatch):
+    import app.editing
+    from pipeline import region
+
+    scan, box, patch, sp = boxes
+    face = (box == 1) & (patch % 100 // 4 == 5)  # box B's front face
+    ins = np.where(box == 1, 0, 2).astype(np.int32)
+    ins[face] = 1  # the proposal: B, its front face as another instance, A
+    sem = np.where(ins == 0, 0, 1).astype(np.int32)
+    s = EditSession(scan, sp, parts=("top", "base"))
+    s.set_segmentation(Segmentation(sem, ins, np.array([0, 1, 1], np.int32), np.ones(3, np.float32), ("top", "base")))
+    s.assign(np.unique(sp.labels[box == 0]), part=1)  # the user painted A as a new instance: confirmed
+    seen = {}
+    real = app.editing.region_of
+
+    def spy(graph, levels, positive, negative, base, other, *rest):
+        seen["other"] = np.asarray(other, np.float64)
+        return real(graph, levels, positive, negative, base, other, *rest)
+
+    monkeypatch.setattr(app.editing, "region_of", spy)
+    s.region_click(int(seed_of(scan, (box == 1) & (patch % 100 // 4 == 4))[0]), part=0, instance=0)  # B's back
+    other = seen["other"]
+    assert (other[box == 0] == 1.0).all()  # confirmed: the full price
+    assert np.allclose(other[face], region.PROPOSED) and region.PROPOSED < 1.0  # only proposed: a share of it
+    assert (other[(box == 1) & ~face] == 0).all()  # the instance's own points
+
+
+def test_a_further_click_adds_the_region_under_it(boxes):
+    scan, box, patch, sp = boxes
+    s = EditSession(scan, sp, parts=("top", "base"))
+    inst = s.region_click(int(seed_of(scan, front(box, patch, 1))[0]), part=0)
+    assert iou(s.ins == inst, box == 1) > 0.97
+    s.region_click(int(seed_of(scan, front(box, patch, 0))[0]), part=0, instance=inst)
+    assert iou(s.ins == inst, np.ones(scan.n, bool)) > 0.97 and len(s.seeds[inst].added) > 0  # both boxes, one undo step
+    s.undo()
+    assert iou(s.ins == inst, box == 1) > 0.97

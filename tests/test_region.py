@@ -128,3 +128,13 @@ def test_the_coarsest_level_that_separates_the_seeds_is_used(scene):
     got = rg.region(graph, levels, pos, neg)[0]
     assert got[pos].all() and not got[neg].any()
     assert iou(rg.region(graph, levels[:1], pos)[0], box == 0) > 0.97  # alone, the coarse level finds box A
+
+
+def test_a_region_over_max_share_of_the_scan_is_not_taken_for_a_part(scene, monkeypatch):
+    scan, box, patch, graph = scene
+    levels = [rg.level(graph, superpoints_of(scan, patch))]
+    seed = seed_of(scan, (box == 0) & (patch % 100 // 4 == 5))
+    assert iou(rg.region(graph, levels, seed)[0], box == 0) > 0.97 and (box == 0).mean() < rg.MAX_SHARE
+    monkeypatch.setattr(rg, "MAX_SHARE", 0.9 * (box == 0).mean())  # box A is now "most of the object"
+    got = rg.region(graph, levels, seed)[0]
+    assert got[seed].all() and got.mean() <= rg.MAX_SHARE
