@@ -5,8 +5,11 @@ had fewer than MAX_CLICKS clicks, click the point of the largest error region (m
 included points, connected over the kNN graph) that lies farthest from that region's border;
 positive when the point belongs to the instance, negative (a Ctrl-click) otherwise. Only where to
 click reads the ground truth; what a click does is `EditSession.region_click`, the code the UI
-runs. Proposed instances that match no ground-truth instance are then removed by negative clicks
-(they would teach the store a wrong part).
+runs. A proposed instance is continued when it matches the ground-truth instance with IoU >=
+FRESH_BELOW; a worse one is left beside it ("New instance", then the click starts one even over
+it: the UI's ClientView.fresh). Proposed instances that match no ground-truth instance are then
+unlabeled with the Remove tool, one click each (they would teach the store a wrong part). As in
+AGILE3D, clicks on the scene count; panel presses (a part, New instance, a tool) do not.
 """
 
 from __future__ import annotations
@@ -24,7 +27,6 @@ THRESHOLDS = (0.8, 0.85, 0.9)
 JUNK_CLICKS = 3  # negative clicks spent at most on a proposed instance that matches nothing
 JUNK_MIN = 0.002  # a proposed instance under this share of the points is not worth a click
 FRESH_BELOW = 0.5  # a proposed instance this far off (IoU) is not continued: the instance starts fresh
-FRESH_MODE = "new"  # "new": a new instance beside it; "remove": the Remove tool takes it away first (a click)
 JUNK_MODE = "remove"  # "negative": Ctrl-clicks on a junk instance; "remove": the Remove tool (one click)
 
 
@@ -52,10 +54,7 @@ def annotate_regions(session, gt_sem: np.ndarray, gt_ins: np.ndarray, edges: np.
         instance = _best_instance(session, truth, part, claimed)
         ious = [_iou(session.ins == instance, truth) if instance is not None else 0.0]
         if instance is not None and ious[0] < FRESH_BELOW:
-            if FRESH_MODE == "remove":  # one click (the Remove tool): counted, IoU 0 after it
-                session.remove(instance)
-                ious.append(0.0)
-            instance = None
+            instance = None  # "New instance": the click starts one beside it (what it keeps is junk below)
         while ious[-1] < target and len(ious) <= MAX_CLICKS:
             held = session.ins == instance if instance is not None else np.zeros(len(truth), bool)
             point = click_point(xyz, edges, truth ^ held)

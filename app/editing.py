@@ -217,10 +217,7 @@ class EditSession:
             removed[old.removed], removed[old.added] = 1.0, -1.0
             add = region_mod.ADD and not negative and old.price is not None
             if negative:
-                keep_out = np.array(pos, np.int64)
-                if region_mod.NEG_WITHIN:  # the piece of this instance around the click, not beyond it
-                    keep_out = np.union1d(keep_out, np.flatnonzero(~held))
-                removed[negative_region(graph, levels, np.array([point]), keep_out)] = 1.0
+                removed[negative_region(graph, levels, np.array([point]), np.array(pos, np.int64))] = 1.0
             elif add:
                 removed[positive_region(graph, levels, np.array([point]), np.array(neg, np.int64), other, logodds)] = -1.0
             args = (np.array(pos, np.int64), np.array(neg, np.int64), base, other, logodds, old.price, removed, not negative and not add)

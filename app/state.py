@@ -42,7 +42,8 @@ class ClientView:
     mode: str = "part"
     active_part: int = 0
     active_instance: int | None = None
-    tool: str = "region"  # region | paint | erase | merge | split | pick
+    fresh: bool = False  # "New instance" pressed: the next region click starts one, even over an instance of the part
+    tool: str = "region"  # region | paint | erase | remove | merge | split | pick
     pending: list[int] = field(default_factory=list)  # instances clicked for merge
     shown: np.ndarray | None = None  # indices of points on screen (hide / isolate)
     focus: np.ndarray | None = None  # points the camera should frame (None: the whole scan)

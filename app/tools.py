@@ -71,13 +71,13 @@ class ToolActions:
             raise ScanError(f"{view.key}: type the part names first, then click to select a part")
         under = session.instance_at(point)
         part = view.active_part
-        if under >= 0 and int(session.sem[point]) == part and not negative:
-            view.active_instance = under
+        if under >= 0 and int(session.sem[point]) == part and not negative and not view.fresh:
+            view.active_instance = under  # continue the instance under the click (unless "New instance" was pressed)
         if negative and under >= 0 and session.next_instance(view.active_instance) != view.active_instance:
             view.active_instance, part = under, int(session.sem[point])  # no active instance: the one under it
         got = session.region_click(point, part, view.active_instance, negative=negative)
         if got >= 0:
-            view.active_instance = got
+            view.active_instance, view.fresh = got, False
         view.emit("active")
         return point
 
@@ -129,7 +129,7 @@ class ToolActions:
             view.emit("active")
 
     def new_instance(self, view: ClientView) -> None:
-        view.active_instance = None
+        view.active_instance, view.fresh = None, True
         view.emit("active")
 
     def set_tool(self, view: ClientView, tool: str) -> None:

@@ -48,7 +48,6 @@ OTHER = 4.0  # extra size price (in units of lam) of points held by another inst
 ADD = True  # a further positive click adds its seed's own region (positive_region) instead of a re-solve at lower prices
 MAX_SHARE = 0.75  # regions over this share of the scan's points are the object, not a part (a flush drawer's click took 91%)
 FIX_REMOVED = True  # the point-level border keeps out what a Ctrl-click's region and the cut left out
-NEG_WITHIN = False  # a Ctrl-click's region is looked for inside the instance (its outside kept out)
 PROPOSED = 0.25  # share of OTHER for points another instance holds only as proposed (the user never confirmed them)
 REMOVED = 50.0  # ... and of points in the region of one of the instance's negative clicks
 BASE = 2.0  # size refund (in units of lam) of points the instance held before its clicks

@@ -210,6 +210,31 @@ def test_remove_tool_unlabels_the_instance_under_the_click(studio):
     c.close()
 
 
+def test_new_instance_makes_the_next_region_click_start_one_over_an_instance_of_the_part(studio):
+    c = connect(studio)
+    s = session_of(studio, c)
+    view = next(iter(studio.views.values()))
+    xyz = s.scan.xyz
+    leg = next(i for i, part in s.instances().items() if s.parts[part] == "leg")
+    p = xyz[s.ins == leg]
+    origin, direction = p[np.argmax(p[:, 2])] + [0, 0, 0.01], np.array([0, 0, -1.0])
+    target = pick_ray(xyz, origin, direction, view.info.point_size)
+    leg = int(s.ins[target])
+    c.click_button("3 leg")
+    c.wait(lambda: view.active_part == 2, 5, "active part leg")
+    c.set_value("Tool", "region")
+    c.wait(lambda: view.tool == "region", 5, "region tool")
+    c.click_button("New instance")
+    c.wait(lambda: view.fresh, 5, "new instance pressed")
+    version = s.version
+    c.click_scene(origin, direction)
+    c.wait(lambda: s.version > version and not view.fresh, 20, "the region click")
+    assert view.active_instance != leg and s.ins[target] == view.active_instance  # a new instance, not the leg's
+    c.click_button("Undo")
+    c.wait(lambda: s.ins[target] == leg, 10, "undo")
+    c.close()
+
+
 def test_granularity_recuts_and_keeps_labels(studio):
     c = connect(studio)
     s = session_of(studio, c)
