@@ -15,6 +15,14 @@ regions are nested. The answer is the region that stays optimal over the widest 
 whole object (every small one). This needs no scale constant: a cabinet door and its handle are
 both stable, and the handle's own seed picks it.
 
+Further clicks on an instance: a Ctrl-click's region is what its seed would select on its own
+(`negative_region`), kept out, also by the point-level border (FIX_REMOVED); a further click adds
+what its seed would select on its own (`positive_region`, ADD) at the instance's price, rather than
+re-solving at lower prices (that jumped to the next stable region, often the whole object). A
+region over MAX_SHARE of the scan is never taken for a part (a flush drawer's first click took 91%
+of a cabinet, the one larger stable region on offer). Points other instances hold only as proposed
+cost PROPOSED of what confirmed ones cost, so a click can grow over a wrong proposal.
+
 Below superpoint level: the superpoints on both sides of the chosen cut form a band; a point-level
 cut inside it (its outer points tied to their side, seeds tied to theirs) moves the border inside
 superpoints, so a superpoint the cut runs through is split along the weakest surface.
