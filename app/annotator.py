@@ -5,8 +5,11 @@ had fewer than MAX_CLICKS clicks, click the point of the largest error region (m
 included points, connected over the kNN graph) that lies farthest from that region's border;
 positive when the point belongs to the instance, negative (a Ctrl-click) otherwise. Only where to
 click reads the ground truth; what a click does is `EditSession.region_click`, the code the UI
-runs. Proposed instances that match no ground-truth instance are then removed by negative clicks
-(they would teach the store a wrong part).
+runs. A proposed instance is continued when it matches the ground-truth instance with IoU >=
+FRESH_BELOW; a worse one is left beside it ("New instance", then the click starts one even over
+it: the UI's ClientView.fresh). Proposed instances that match no ground-truth instance are then
+unlabeled with the Remove tool, one click each (they would teach the store a wrong part). As in
+AGILE3D, clicks on the scene count; panel presses (a part, New instance, a tool) do not.
 """
 
 from __future__ import annotations
@@ -23,6 +26,8 @@ MAX_CLICKS = 20  # per instance, as AGILE3D's evaluation
 THRESHOLDS = (0.8, 0.85, 0.9)
 JUNK_CLICKS = 3  # negative clicks spent at most on a proposed instance that matches nothing
 JUNK_MIN = 0.002  # a proposed instance under this share of the points is not worth a click
+FRESH_BELOW = 0.5  # a proposed instance this far off (IoU) is not continued: the instance starts fresh
+JUNK_MODE = "remove"  # "negative": Ctrl-clicks on a junk instance; "remove": the Remove tool (one click)
 
 
 @dataclass
@@ -48,6 +53,8 @@ def annotate_regions(session, gt_sem: np.ndarray, gt_ins: np.ndarray, edges: np.
         part = int(gt_sem[truth][0])
         instance = _best_instance(session, truth, part, claimed)
         ious = [_iou(session.ins == instance, truth) if instance is not None else 0.0]
+        if instance is not None and ious[0] < FRESH_BELOW:
+            instance = None  # "New instance": the click starts one beside it (what it keeps is junk below)
         while ious[-1] < target and len(ious) <= MAX_CLICKS:
             held = session.ins == instance if instance is not None else np.zeros(len(truth), bool)
             point = click_point(xyz, edges, truth ^ held)
@@ -66,6 +73,11 @@ def annotate_regions(session, gt_sem: np.ndarray, gt_ins: np.ndarray, edges: np.
         out.final_iou.append(round(float(ious[-1]), 4))
     # the instances no ground truth claimed: remove them (negative clicks on each)
     for junk in sorted(set(np.unique(session.ins[session.ins >= 0]).tolist()) - claimed):
+        if JUNK_MODE == "remove":
+            if (session.ins == junk).mean() >= JUNK_MIN:
+                session.remove(junk)
+                out.clicks += 1
+            continue
         for _ in range(JUNK_CLICKS):
             held = session.ins == junk
             if held.mean() < JUNK_MIN:
@@ -91,8 +103,33 @@ def click_point(xyz: np.ndarray, edges: np.ndarray, error: np.ndarray) -> int:
     outside[inside] = False
     if not outside.any():
         return int(inside[0])
-    dist, _ = cKDTree(xyz[outside]).query(xyz[inside])
-    return int(inside[np.argmax(dist)])
+    return int(inside[_farthest(xyz, edges, inside, outside)])
+
+
+def _farthest(xyz: np.ndarray, edges: np.ndarray, inside: np.ndarray, outside: np.ndarray, batch: int = 512) -> int:
+    """argmax over `inside` of the distance to the nearest `outside` point (the first on ties),
+    exactly, without querying every inside point against every outside one (a region of 40k
+    points took 50 ms a click): the distance to the region's border (outside points joined to it
+    by a kNN edge) bounds it from above, so only points whose bound still beats the best are asked."""
+    cross = outside[edges[:, 0]] != outside[edges[:, 1]]
+    border = np.unique(edges[cross][outside[edges[cross]]])
+    tree = cKDTree(xyz[outside])
+    if not len(border):
+        return int(np.argmax(tree.query(xyz[inside])[0]))
+    bound = cKDTree(xyz[border]).query(xyz[inside])[0]
+    order = np.argsort(-bound, kind="stable")
+    best, best_k = -1.0, -1
+    for start in range(0, len(order), batch):
+        ks = order[start:start + batch]
+        if bound[ks[0]] < best:
+            break
+        dist = tree.query(xyz[inside[ks]])[0]
+        top = float(dist.max())
+        if top >= best:
+            first = int(ks[dist == top].min())
+            best_k = first if top > best else min(best_k, first)
+            best = top
+    return best_k
 
 
 def _best_instance(session, truth: np.ndarray, part: int, claimed: set[int]) -> int | None:

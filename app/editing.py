@@ -7,22 +7,22 @@ on one scan share one session), records a reversible change and schedules an aut
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
-from app.autosave import Autosaver
+from app.autosave import Autosaver, restore, state_arrays
 from app.session_lock import SessionLock
 from app.tally import InstanceTally
 from app.labels import _components, _members, global_instances, majority_labels  # noqa: F401 (re-exported)
 from pipeline.errors import ScanError
 from pipeline.scan import Scan
 from pipeline.segmentation import Segmentation
-from pipeline.region import RegionCache, compute_levels, negative_region, part_logodds
+from pipeline.region import RegionCache, compute_levels, negative_region, part_logodds, positive_region
 from pipeline.region import region as region_of
+import pipeline.region as region_mod
 from pipeline.superpoints import Superpoints
 
 Recut = Callable[[Scan, float], Superpoints]  # (scan, reg) -> superpoints
@@ -57,6 +57,7 @@ class Seeds:
     base: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     price: float | None = None  # the size price the first click chose (pipeline.region)
     removed: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # negative clicks' regions
+    added: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # further clicks' own regions (region.ADD)
 
 
 def default_recut(scan: Scan, reg: float) -> Superpoints:
@@ -105,7 +106,8 @@ class EditSession:
         self._autosave = Autosaver(Path(autosave_path)) if autosave_path else None
         self._sp_index = _members(superpoints.labels)
         if self._autosave is not None and self._autosave.path.exists():
-            self._restore(self._autosave.path)
+            restore(self, self._autosave.path)
+            self._tally.reset(self.sem, self.ins)
 
     # ----- reading -----
     def snapshot(self) -> tuple[np.ndarray, np.ndarray, tuple[str, ...], np.ndarray, int]:
@@ -204,20 +206,23 @@ class EditSession:
             neg = old.negative + ((int(point),) if negative else ())
             base = np.zeros(self.scan.n, bool)
             base[old.base] = True
-            other = (self.ins >= 0) & ~held
+            other = ((self.ins >= 0) & ~held) * np.where(self.confirmed, 1.0, region_mod.PROPOSED)
             logodds = None if self.probabilities is None else part_logodds(self.probabilities, part)
             graph, levels = self._regions.get(self.scan, self.levels or [self.superpoints])
-            removed = np.zeros(self.scan.n, bool)
-            removed[old.removed] = True
+            removed = np.zeros(self.scan.n)  # +1: a Ctrl-click's region, kept out; -1: a click's, kept in
+            removed[old.removed], removed[old.added] = 1.0, -1.0
+            add = region_mod.ADD and not negative and old.price is not None
             if negative:
-                removed |= negative_region(graph, levels, np.array([point]), np.array(pos, np.int64))
-            args = (np.array(pos, np.int64), np.array(neg, np.int64), base, other, logodds, old.price, removed, not negative)
+                removed[negative_region(graph, levels, np.array([point]), np.array(pos, np.int64))] = 1.0
+            elif add:
+                removed[positive_region(graph, levels, np.array([point]), np.array(neg, np.int64), other, logodds)] = -1.0
+            args = (np.array(pos, np.int64), np.array(neg, np.int64), base, other, logodds, old.price, removed, not negative and not add)
             mask, price = region_of(graph, levels, *args)
             idx = np.flatnonzero(mask | held)
             sem_new = np.where(mask[idx], part, -1).astype(np.int32)
             ins_new = np.where(mask[idx], instance, -1).astype(np.int32)
             seeds = dict(self.seeds)
-            seeds[instance] = Seeds(pos, neg, old.base, price, np.flatnonzero(removed))
+            seeds[instance] = Seeds(pos, neg, old.base, price, np.flatnonzero(removed > 0), np.flatnonzero(removed < 0))
             self._apply("region", idx, sem_new, ins_new, seeds=seeds)
             return int(instance)
 
@@ -225,6 +230,12 @@ class EditSession:
         with self.lock:
             idx = self.points_of(superpoint_ids)
             self._apply("erase", idx, np.full(len(idx), -1, np.int32), np.full(len(idx), -1, np.int32))
+
+    def remove(self, instance: int) -> None:
+        """Unlabel every point of one instance (one undo step): a wrong proposal gone in one click."""
+        with self.lock:
+            idx = np.flatnonzero(self.ins == instance) if instance >= 0 else np.zeros(0, np.int64)
+            self._apply("remove", idx, np.full(len(idx), -1, np.int32), np.full(len(idx), -1, np.int32))
 
     def merge(self, keep: int, other: int) -> None:
         """Fold instance `other` into `keep` (its part wins)."""
@@ -403,37 +414,7 @@ class EditSession:
 
     def _locked_state(self) -> dict[str, np.ndarray]:
         with self.lock:
-            return self._state_arrays()
-
-    def _state_arrays(self) -> dict[str, np.ndarray]:
-        return {
-            "sem": self.sem.copy(),
-            "ins": self.ins.copy(),
-            "superpoints": self.superpoints.labels.copy(),
-            "edges": self.superpoints.edges.copy(),
-            "reg": np.float64(self.reg),
-            "parts": np.array(json.dumps(list(self.parts))),
-            "n": np.int64(self.scan.n),
-            "confirmed": self.confirmed.copy(),
-        }
-
-    def _restore(self, path: Path) -> None:
-        """Take the autosaved labels when they belong to this scan (same point count)."""
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                if int(z["n"]) != self.scan.n:
-                    return
-                self.sem = z["sem"].astype(np.int32)
-                self.ins = z["ins"].astype(np.int32)
-                self.parts = tuple(json.loads(str(z["parts"])))
-                self.superpoints = Superpoints(z["superpoints"].astype(np.int32), z["edges"].astype(np.int32))
-                self.reg = float(z["reg"])
-                if "confirmed" in z.files:
-                    self.confirmed = z["confirmed"].astype(bool)
-        except (OSError, KeyError, ValueError) as exc:
-            raise ScanError(f"{path}: the autosave cannot be read ({exc}); delete it to start over") from exc
-        self._sp_index = _members(self.superpoints.labels)
-        self._tally.reset(self.sem, self.ins)
+            return state_arrays(self)
 
 
 from app.registry import SessionRegistry  # noqa: E402,F401 (re-exported: the app and tests import it from here)

@@ -15,6 +15,14 @@ regions are nested. The answer is the region that stays optimal over the widest 
 whole object (every small one). This needs no scale constant: a cabinet door and its handle are
 both stable, and the handle's own seed picks it.
 
+Further clicks on an instance: a Ctrl-click's region is what its seed would select on its own
+(`negative_region`), kept out, also by the point-level border (FIX_REMOVED); a further click adds
+what its seed would select on its own (`positive_region`, ADD) at the instance's price, rather than
+re-solving at lower prices (that jumped to the next stable region, often the whole object). A
+region over MAX_SHARE of the scan is never taken for a part (a flush drawer's first click took 91%
+of a cabinet, the one larger stable region on offer). Points other instances hold only as proposed
+cost PROPOSED of what confirmed ones cost, so a click can grow over a wrong proposal.
+
 Below superpoint level: the superpoints on both sides of the chosen cut form a band; a point-level
 cut inside it (its outer points tied to their side, seeds tied to theirs) moves the border inside
 superpoints, so a superpoint the cut runs through is split along the weakest surface.
@@ -46,6 +54,10 @@ BEND = 1.0  # affinity falls as exp(-BEND * (1 - cos angle)) across a convex ben
 COLOR = 8.0  # ... and as exp(-COLOR * |rgb difference| / 255 / sqrt 3)
 GAP = 2.0  # ... and as exp(-GAP * (d / median d - 1)) beyond the typical point spacing
 OTHER = 4.0  # extra size price (in units of lam) of points held by another instance
+ADD = True  # a further positive click adds its seed's own region (positive_region) instead of a re-solve at lower prices
+MAX_SHARE = 0.75  # regions over this share of the scan's points are the object, not a part (a flush drawer's click took 91%)
+FIX_REMOVED = True  # the point-level border keeps out what a Ctrl-click's region and the cut left out
+PROPOSED = 0.25  # share of OTHER for points another instance holds only as proposed (the user never confirmed them)
 REMOVED = 50.0  # ... and of points in the region of one of the instance's negative clicks
 BASE = 2.0  # size refund (in units of lam) of points the instance held before its clicks
 PROB = 0.3  # a detector's per-point log-odds lower the size price by this share each
@@ -266,7 +278,10 @@ def _region(
         inside = solve(chosen, pos_sp, neg_sp, price * grow - keep)
     mask = inside[lab]
     if refine:
-        mask = refine_points(graph, chosen, inside, mask, positive, negative)
+        held_out = None
+        if FIX_REMOVED and removed is not None:
+            held_out = np.flatnonzero((removed > 0) & ~mask)  # a Ctrl-click's region the cut left out stays out
+        mask = refine_points(graph, chosen, inside, mask, positive, negative if held_out is None else np.union1d(negative, held_out))
     return mask, float(price), chosen
 
 
@@ -274,6 +289,13 @@ def negative_region(graph: PointGraph, levels: list[Level], negative: np.ndarray
     """(N,) bool: what a Ctrl-click takes away: the region its seed would select on its own (the
     instance's positive seeds kept out), so one click removes a whole wrongly included piece."""
     return region(graph, levels, np.asarray(negative, np.int64), np.asarray(positive, np.int64), refine=False)[0]
+
+
+def positive_region(graph: PointGraph, levels: list[Level], positive: np.ndarray, negative: np.ndarray, other=None, logodds=None) -> np.ndarray:
+    """(N,) bool: what a further click adds to an instance: the region its seed would select on
+    its own (the instance's negative seeds kept out), so a click on a missed piece adds that
+    piece rather than re-solving the whole instance at a lower size price."""
+    return region(graph, levels, np.asarray(positive, np.int64), np.asarray(negative, np.int64), other=other, logodds=logodds, refine=False)[0]
 
 
 def _unaries(lv: Level, lab, s, base, other, logodds, removed=None) -> tuple[np.ndarray, np.ndarray]:
@@ -321,7 +343,9 @@ def _most_stable(lv: Level, pos_sp, neg_sp, grow, keep, solve, prices) -> tuple[
     everything = np.ones(lv.count, bool)
     everything[neg_sp] = False
     ranked = sorted(found.values(), key=lambda item: -len(item[1]))
-    pick = next((r for r in ranked if not (np.array_equal(r[0], seeds_only) or np.array_equal(r[0], everything))), None)
+    most = MAX_SHARE * lv.size.sum()  # a region over this share of the scan is the object, not one of its parts
+    trivial = lambda r: np.array_equal(r[0], seeds_only) or np.array_equal(r[0], everything) or lv.size[r[0]].sum() > most  # noqa: E731
+    pick = next((r for r in ranked if not trivial(r)), None)
     if pick is None:  # nothing between: the smaller of the two
         pick = min(ranked, key=lambda r: r[0].sum())
     return pick[0], float(np.sqrt(min(pick[1]) * max(pick[1])))
