@@ -65,12 +65,12 @@ def test_preparation_reports_progress_and_matches_the_direct_computation():
 
 
 def test_preparation_failure_is_handed_to_the_waiter(monkeypatch):
-    import pipeline.superpoints as superpoints
+    import pipeline.apart as apart
 
     def broken(*a, **kw):
         raise ValueError("boom")
 
-    monkeypatch.setattr(superpoints, "compute_superpoints", broken)
+    monkeypatch.setattr(apart, "prepare_superpoints", broken)  # what Preparation calls for the cut
     prep = Preparation(generate("Chair", seed=0, points=500), size=32)
     with pytest.raises(ValueError, match="boom"):
         prep.superpoints(timeout=30)

@@ -314,8 +314,16 @@ def test_push_keeps_the_scans_superpoints_and_tuning_uses_them(tmp_path, chair, 
     fresh = compute_superpoints(chair)
     assert kept is not None and np.array_equal(kept.labels, fresh.labels) and np.array_equal(kept.edges, fresh.edges)
     prototype._SAMPLES.clear()
-    monkeypatch.setattr(prototype, "compute_superpoints", lambda *a, **k: pytest.fail("recomputed at tune time"))
-    PrototypeDetector(epochs=20).tune([store.load_shape(sid)], chair.parts)
+    shape = store.load_shape(sid)
+    real = prototype.compute_superpoints
+
+    def cut(scan, *a, **k):  # the stored shape's own cut must come from the store; its input variants
+        if scan is shape:  # (no normals, 10k points: prototype augment=1) are other scans, cut here
+            pytest.fail("recomputed at tune time")
+        return real(scan, *a, **k)
+
+    monkeypatch.setattr(prototype, "compute_superpoints", cut)
+    PrototypeDetector(epochs=20).tune([shape], chair.parts)
     monkeypatch.undo()
 
     path = tmp_path / superpoints_file(store.shape(sid).scan_file)
