@@ -59,6 +59,17 @@ def front_point(client: ViserClient, studio: Studio, xy=(0.0, 0.0)) -> tuple[int
     return point, origin, direction
 
 
+def paint_a_new_instance(c: ViserClient, studio: Studio, s, view, what: str) -> None:
+    """With the paint tool, one click on the front point as a new instance; wait until the session changed."""
+    c.set_value("Tool", "paint")
+    c.wait(lambda: view.tool == "paint", 5, "paint tool")
+    c.click_button("New instance")
+    _, origin, direction = front_point(c, studio)
+    version = s.version
+    c.click_scene(origin, direction)
+    c.wait(lambda: s.version > version, 10, what)
+
+
 def part_buttons(client: ViserClient) -> list[str]:
     """Labels of the per-part buttons ("1 arm", ...), top to bottom."""
     with client._cond:
@@ -715,13 +726,7 @@ def test_a_slow_granularity_recut_does_not_block_the_tab(studio):
         count = s.superpoints.count
         c.set_value("Granularity", 0.2)
         assert started.wait(10), "the re-cut did not start"
-        c.set_value("Tool", "paint")
-        c.wait(lambda: view.tool == "paint", 5, "paint tool")
-        c.click_button("New instance")
-        _, origin, direction = front_point(c, studio)
-        version = s.version
-        c.click_scene(origin, direction)
-        c.wait(lambda: s.version > version, 10, "the click during the re-cut")
+        paint_a_new_instance(c, studio, s, view, "the click during the re-cut")
         assert s.superpoints.count == count and s.reg != 0.2  # the cut is still running
         assert c.value("Granularity") == 0.2  # the panel's refresh after the click left the slider alone
     finally:
@@ -757,13 +762,7 @@ def test_a_click_goes_through_while_another_tab_s_scan_prepares(studio, monkeypa
         other.wait(lambda: key in studio._preparations, 30, "the kettle's preparation")
         prep = studio.preparation(key)
         other.wait(lambda: prep.text.startswith("superpoints of"), 30, "the kettle's cut")
-        c.set_value("Tool", "paint")
-        c.wait(lambda: view.tool == "paint", 5, "paint tool")
-        c.click_button("New instance")
-        _, origin, direction = front_point(c, studio)
-        version = s.version
-        c.click_scene(origin, direction)
-        c.wait(lambda: s.version > version, 10, "the click during the other scan's cut")
+        paint_a_new_instance(c, studio, s, view, "the click during the other scan's cut")
         assert not busy.done()
         with pytest.raises(TimeoutError):  # the kettle is still in its cut, behind the busy worker
             prep.superpoints(timeout=0)

@@ -22,12 +22,17 @@ def rotated(scan, rot):
     return replace(scan, xyz=(scan.xyz @ rot.T).astype(np.float32), normal=(scan.normal @ rot.T).astype(np.float32))
 
 
+def tuned_on_three(category: str, test_seed: int):
+    """(prompt tuned on demo seeds 0-2 of `category`, the test scan of `test_seed`, its superpoints)."""
+    train = [generate(category, seed=s, points=POINTS) for s in (0, 1, 2)]
+    prompt = PrototypeDetector(epochs=150, augment=0).tune(train, train[0].parts)
+    test = generate(category, seed=test_seed, points=POINTS)
+    return prompt, test, compute_superpoints(test)
+
+
 @pytest.fixture(scope="module")
 def kettles():
-    train = [generate("Kettle", seed=s, points=POINTS) for s in (0, 1, 2)]
-    prompt = PrototypeDetector(epochs=150, augment=0).tune(train, train[0].parts)
-    test = generate("Kettle", seed=5, points=POINTS)
-    return prompt, test, compute_superpoints(test)
+    return tuned_on_three("Kettle", test_seed=5)
 
 
 def test_the_24_axis_rotations_are_distinct_and_proper():
@@ -73,10 +78,7 @@ def test_labels_hold_up_on_a_z_up_copy(kettles):
 
 @pytest.fixture(scope="module")
 def cabinets():
-    train = [generate("StorageFurniture", seed=s, points=POINTS) for s in (0, 1, 2)]
-    prompt = PrototypeDetector(epochs=150, augment=0).tune(train, train[0].parts)
-    test = generate("StorageFurniture", seed=6, points=POINTS)
-    return prompt, test, compute_superpoints(test)
+    return tuned_on_three("StorageFurniture", test_seed=6)
 
 
 @pytest.mark.parametrize("seed", [3, 4, 5])
