@@ -12,6 +12,7 @@ import numpy as np
 
 from pipeline.atomic import atomic_save_npz
 from pipeline.errors import ScanError
+from pipeline.formats import read_arrays
 from pipeline.superpoints import Superpoints
 
 
@@ -85,16 +86,18 @@ def restore(session, path: Path) -> None:
     from app.labels import _members
 
     try:
-        with np.load(path, allow_pickle=False) as z:
-            if int(z["n"]) != session.scan.n:
-                return
-            session.sem = z["sem"].astype(np.int32)
-            session.ins = z["ins"].astype(np.int32)
-            session.parts = tuple(json.loads(str(z["parts"])))
-            session.superpoints = Superpoints(z["superpoints"].astype(np.int32), z["edges"].astype(np.int32))
-            session.reg = float(z["reg"])
-            if "confirmed" in z.files:
-                session.confirmed = z["confirmed"].astype(bool)
-    except (OSError, KeyError, ValueError) as exc:
+        z = read_arrays(path)  # the one allow-list reader
+        if int(z["n"]) != session.scan.n:
+            return
+        session.sem = z["sem"].astype(np.int32)
+        session.ins = z["ins"].astype(np.int32)
+        session.parts = tuple(json.loads(str(z["parts"])))
+        session.superpoints = Superpoints(z["superpoints"].astype(np.int32), z["edges"].astype(np.int32))
+        session.reg = float(z["reg"])
+        if "confirmed" in z:
+            session.confirmed = z["confirmed"].astype(bool)
+    except ScanError as exc:
+        raise ScanError(f"{path}: the autosave cannot be read ({str(exc).removeprefix(f'{path}: ')}); delete it to start over") from None
+    except (OSError, KeyError, ValueError, TypeError, AttributeError) as exc:
         raise ScanError(f"{path}: the autosave cannot be read ({exc}); delete it to start over") from exc
     session._sp_index = _members(session.superpoints.labels)

@@ -246,17 +246,15 @@ def _read_superpoints(path: Path, n: int) -> Superpoints | None:
     return Superpoints(labels=labels, edges=edges)
 
 
-def _read_confirmed(path: Path, n: int, what: str, hint: str) -> np.ndarray | None:
-    """The label file's optional confirmed mask (files written before it have none: all confirmed)."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            if "confirmed" not in z.files:
-                return None
-            mask = z["confirmed"]
-    except (OSError, ValueError) as exc:
-        raise ScanError(f"{path}: unreadable {what} ({exc}); {hint}") from None
-    if mask.shape != (n,) or mask.dtype != bool:
-        raise ScanError(f"{path}: {what} has a confirmed mask of {mask.dtype} {mask.shape} for {n} points; {hint}")
+def _read_confirmed(labels: dict, path: Path, n: int, what: str, hint: str) -> np.ndarray | None:
+    """The label file's optional confirmed mask, from its arrays as read (files written before it
+    have none: all confirmed)."""
+    mask = labels.get("confirmed")
+    if mask is None:
+        return None
+    if not isinstance(mask, np.ndarray) or mask.shape != (n,) or mask.dtype != bool:
+        shape = f"{mask.dtype} {mask.shape}" if isinstance(mask, np.ndarray) else type(mask).__name__
+        raise ScanError(f"{path}: {what} has a confirmed mask of {shape} for {n} points; {hint}")
     return mask
 
 
@@ -539,7 +537,7 @@ class Store:
         sem = labels["sem"].astype(np.int64)
         if sem.min(initial=-1) < -1 or sem.max(initial=-1) >= len(own_parts):
             raise ScanError(f"{label_path}: label file of stored shape {info.id} has labels outside its part list; {hint}")
-        confirmed = _read_confirmed(label_path, n, f"label file of stored shape {info.id}", hint)
+        confirmed = _read_confirmed(labels, label_path, n, f"label file of stored shape {info.id}", hint)
         return StoredScan(
             confirmed=confirmed,
             superpoints=_read_superpoints(self.folder / superpoints_file(info.scan_file), n),
