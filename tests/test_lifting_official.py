@@ -23,6 +23,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # conftest, when run as a script
 
 from conftest import SHARED_DATA, needs_shared_data  # noqa: E402
+from test_lifting import dets  # noqa: E402  (the same hand-made detections as the lifting tests)
 
 from pipeline.detections import Detections  # noqa: E402
 from pipeline.lifting import LiftOptions, incidence, lift, vote  # noqa: E402
@@ -229,18 +230,6 @@ def hide(scene: Scene, view: int, points: np.ndarray) -> Scene:
     visible[view, points] = False
     index[view][np.isin(index[view], points)] = -1
     return with_views(scene, visible=visible, index=index)
-
-
-def dets(boxes, parts=("leg", "handle", "door"), view=None, part=None) -> Detections:
-    boxes = np.array(boxes, np.float32).reshape(-1, 4)
-    m = boxes.shape[0]
-    return Detections(
-        boxes=boxes,
-        view=np.zeros(m, np.int32) if view is None else np.array(view, np.int32),
-        part=np.zeros(m, np.int32) if part is None else np.array(part, np.int32),
-        score=np.full(m, 0.9, np.float32),
-        parts=tuple(parts),
-    )
 
 
 def scores(scene: Scene, d: Detections, options: LiftOptions) -> tuple[np.ndarray, np.ndarray]:
