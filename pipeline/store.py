@@ -19,7 +19,7 @@ import sqlite3
 import threading
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Sequence, TypeVar
@@ -202,6 +202,7 @@ class StoredScan(Scan):
 
     confirmed: np.ndarray | None = None  # (N,) bool, None = every label confirmed
     superpoints: Superpoints | None = None  # kept at push time (None: a store from before, or another cut)
+    variants: dict[str, np.ndarray] | None = None  # the prototype's input variants' arrays, kept likewise
 
 
 # The superpoints of a pushed scan are kept beside its points (labels/scans/<digest>.superpoints.npz),
@@ -235,15 +236,60 @@ def _read_superpoints(path: Path, n: int) -> Superpoints | None:
         z = read_arrays(path)
         if str(z["cut"]) != superpoint_cut():
             return None
-        labels, edges = np.asarray(z["labels"]).astype(np.int32), np.asarray(z["edges"]).astype(np.int32)
+        return _checked_superpoints(z["labels"], z["edges"], n)
     except (PartslipError, KeyError, ValueError, TypeError):
         return None
+
+
+def _checked_superpoints(labels: np.ndarray, edges: np.ndarray, n: int) -> Superpoints | None:
+    """Superpoints of n points from kept arrays, or None unless every id is used and every edge joins two."""
+    labels, edges = np.asarray(labels).astype(np.int32), np.asarray(edges).astype(np.int32)
     count = int(labels.max()) + 1 if labels.size else 0
     if labels.shape != (n,) or labels.min(initial=0) < 0 or edges.ndim != 2 or edges.shape[1:] != (2,) or (edges.size and (edges.min() < 0 or edges.max() >= count)):
         return None
     if np.bincount(labels, minlength=count).min(initial=1) == 0:
         return None
     return Superpoints(labels=labels, edges=edges)
+
+
+# The prototype's input variants of a pushed scan (`pipeline.detectors.prototype.input_variants`:
+# estimated normals, a 10k-point sample) and their superpoints are kept the same way
+# (labels/scans/<digest>.variants.npz, tagged with the cut and the variants' recipe): cutting them
+# again was 2 of 3 cuts per stored shape at every cold tune (16 shapes: 27.5 s of it, issue 11).
+VARIANTS_SUFFIX = ".variants.npz"
+
+
+def variants_tag() -> str:
+    from pipeline.detectors.prototype import variant_recipe
+
+    return json.dumps({"cut": superpoint_cut(), "variants": variant_recipe()}, sort_keys=True)
+
+
+def variants_file(scan_file: str) -> str:
+    return scan_file.removesuffix(".npz") + VARIANTS_SUFFIX
+
+
+def _read_variants(path: Path, n: int) -> dict[str, np.ndarray] | None:
+    """The kept variant arrays of a scan of n points (normal0, labels{i}, edges{i}), or None when
+    absent, unreadable, stale or inconsistent (then tuning computes them again)."""
+    if not path.is_file():
+        return None
+    try:
+        z = read_arrays(path)
+        if str(z.pop("tag")) != variants_tag():
+            return None
+        normal = z["normal0"]
+        if normal.shape != (n, 3) or normal.dtype != np.float32 or not np.isfinite(normal).all():
+            return None
+        out = {"normal0": normal}
+        for i in range((len(z) - 1) // 2):  # normal0, then labels{i} and edges{i} per variant
+            sp = _checked_superpoints(z[f"labels{i}"], z[f"edges{i}"], len(z[f"labels{i}"]))
+            if sp is None:
+                return None
+            out[f"labels{i}"], out[f"edges{i}"] = sp.labels, sp.edges
+        return out if len(out) == len(z) else None
+    except (PartslipError, KeyError, ValueError, TypeError, AttributeError):
+        return None
 
 
 def _read_confirmed(labels: dict, path: Path, n: int, what: str, hint: str) -> np.ndarray | None:
@@ -406,6 +452,7 @@ class Store:
 
         scan_rel = self._write_scan(scan)
         self._keep_superpoints(scan, scan_rel, superpoints)
+        self._keep_variants(scan, scan_rel)
         label_rel = f"labels/l-{uuid.uuid4().hex}.npz"
         atomic_save_npz(self.folder / label_rel, sem=sem, ins=ins, parts=np.array(parts, dtype=str), **extra)
 
@@ -447,6 +494,7 @@ class Store:
         if not (self.folder / scan_rel).exists():  # a concurrent remove of an identical scan took it
             self._write_scan(scan)
             self._keep_superpoints(scan, scan_rel, superpoints)
+            self._keep_variants(scan, scan_rel)
         return shape_id
 
     def _keep_superpoints(self, scan: Scan, scan_rel: str, superpoints: Superpoints | None) -> None:
@@ -459,6 +507,30 @@ class Store:
     @staticmethod
     def _save_superpoints(path: Path, sp: Superpoints) -> None:
         atomic_save_npz(path, labels=np.asarray(sp.labels, np.int32), edges=np.asarray(sp.edges, np.int32).reshape(-1, 2), cut=np.array(superpoint_cut()))
+
+    def _keep_variants(self, scan: Scan, scan_rel: str) -> None:
+        from pipeline.detectors.prototype import variant_arrays
+
+        path = self.folder / variants_file(scan_rel)
+        if _read_variants(path, scan.n) is None:
+            self._save_variants(path, variant_arrays(self._as_stored(scan)))
+
+    @staticmethod
+    def _as_stored(scan: Scan) -> Scan:
+        """The scan with its arrays as the store writes them (what `load_shape` hands tuning)."""
+        return replace(scan, xyz=np.ascontiguousarray(scan.xyz, np.float32), rgb=np.ascontiguousarray(scan.rgb, np.uint8),
+                       normal=np.ascontiguousarray(scan.normal, np.float32))
+
+    @staticmethod
+    def _save_variants(path: Path, arrays: dict[str, np.ndarray]) -> None:
+        atomic_save_npz(path, tag=np.array(variants_tag()), **arrays)
+
+    def save_variants(self, shape_id: int, arrays: dict[str, np.ndarray]) -> None:
+        """Keep the input variants' arrays computed for a stored shape that had none (a store from
+        before they were kept, a stale or damaged file), so the next tuning does not cut them again."""
+        info = self.shape(shape_id)
+        if np.shape(arrays.get("normal0")) == (info.points, 3):
+            self._save_variants(self.folder / variants_file(info.scan_file), arrays)
 
     def save_superpoints(self, shape_id: int, sp: Superpoints) -> None:
         """Keep superpoints computed for a stored shape that had none (a store from before they
@@ -541,6 +613,7 @@ class Store:
         return StoredScan(
             confirmed=confirmed,
             superpoints=_read_superpoints(self.folder / superpoints_file(info.scan_file), n),
+            variants=_read_variants(self.folder / variants_file(info.scan_file), n),
             xyz=points["xyz"].astype(np.float32),
             rgb=points["rgb"].astype(np.uint8),
             normal=points["normal"].astype(np.float32),
@@ -572,6 +645,7 @@ class Store:
                 (self.folder / rel).unlink(missing_ok=True)
                 if rel.startswith("labels/scans/"):
                     (self.folder / superpoints_file(rel)).unlink(missing_ok=True)
+                    (self.folder / variants_file(rel)).unlink(missing_ok=True)
             return files
 
         self._tx(delete)

@@ -70,13 +70,22 @@ def remap_labels(scan: Scan, parts: Sequence[str]) -> Scan:
 
 
 def kept_superpoints(store: Store, shape_id: int, scan: Scan) -> Scan:
-    """A stored shape with its superpoints: a shape pushed before they were kept (or under another
-    cut) gets them computed once and saved, so later tunings do not compute them again."""
-    if getattr(scan, "superpoints", None) is not None or not hasattr(scan, "superpoints"):
+    """A stored shape with its superpoints and its input variants' (`prototype.variant_arrays`): a
+    shape pushed before they were kept (or under another cut, or with a damaged file) gets them
+    computed once and saved, so later tunings do not compute them again."""
+    if not hasattr(scan, "superpoints"):
         return scan
-    sp = compute_superpoints(scan)
-    store.save_superpoints(shape_id, sp)
-    return replace(scan, superpoints=sp)
+    if scan.superpoints is None:
+        sp = compute_superpoints(scan)
+        store.save_superpoints(shape_id, sp)
+        scan = replace(scan, superpoints=sp)
+    if getattr(scan, "variants", None) is None and hasattr(scan, "variants"):
+        from pipeline.detectors.prototype import variant_arrays
+
+        arrays = variant_arrays(scan)
+        store.save_variants(shape_id, arrays)
+        scan = replace(scan, variants=arrays)
+    return scan
 
 
 @dataclass(frozen=True)

@@ -173,12 +173,16 @@ from pipeline.demo import generate
 from pipeline.detectors.prototype import PrototypeDetector
 from pipeline.store import Store
 folder, tag, count = sys.argv[1], sys.argv[2], int(sys.argv[3])
+import pipeline.detectors.prototype as prototype
+from pipeline.superpoints import compute_superpoints
 base = generate("Kettle", seed=3, points=1500)
+sp, arrays = compute_superpoints(base), prototype.variant_arrays(base)  # cut once: the test times the database, not the cuts
+prototype.variant_arrays = lambda scan: arrays
 store = Store(folder)
 print("ready", flush=True)
 sys.stdin.readline()  # start together
 for i in range(count):
-    store.push(replace(base, xyz=base.xyz + i * 1e-3), "Kettle", source=f"{tag}-{i}", who=tag)
+    store.push(replace(base, xyz=base.xyz + i * 1e-3), "Kettle", source=f"{tag}-{i}", who=tag, superpoints=sp)
 """
 
 
@@ -267,13 +271,17 @@ def test_a_lock_held_past_the_retry_bound_is_one_clear_error(tmp_path, chair, mo
 
     monkeypatch.setattr(store_module, "BUSY_TIMEOUT_MS", 50)
     monkeypatch.setattr(store_module, "LOCK_RETRY_S", 0.2)
+    from pipeline.detectors import prototype
+
+    sp, arrays = store_module.compute_superpoints(chair), prototype.variant_arrays(chair)  # the push's cuts, done
+    monkeypatch.setattr(prototype, "variant_arrays", lambda scan: arrays)  # before the lock: only the lock is timed
     store = Store(tmp_path)
     started = threading.Event()
     holder = threading.Thread(target=_hold_write_lock, args=(tmp_path / "store.db", 0.8, started))
     holder.start()
     started.wait()
     with pytest.raises(StoreError, match="still locked by another process") as info:
-        store.push(chair, "Chair", source="late")
+        store.push(chair, "Chair", source="late", superpoints=sp)
     holder.join()
     _one_line(info.value, tmp_path / "store.db")
     assert store.shapes() == [] and list((tmp_path / "labels").glob("l-*.npz")) == []  # nothing half-pushed
@@ -298,47 +306,90 @@ def test_real_shapes_round_trip_through_the_store(tmp_path):
 
 
 def test_push_keeps_the_scans_superpoints_and_tuning_uses_them(tmp_path, chair, monkeypatch):
-    """Issue 11 (cold tune): the superpoints are cut at push time and loaded with the shape, so a
-    worker's first tuning never cuts them again; a store from before (no file) or a changed cut
-    (stale file) still works: they are computed once and kept."""
+    """Issue 11 (cold tune): the superpoints of the scan and of its input variants (prototype
+    augment=1: no normals, 10k points) are cut at push time and loaded with the shape, so a
+    worker's first tuning cuts nothing; a store from before (no file), a changed cut or variant
+    recipe (stale file) or a damaged file still works: they are computed once and kept."""
     import pipeline.detectors.prototype as prototype
     import pipeline.store as store_module
     from pipeline.project import Project
-    from pipeline.store import superpoints_file
+    from pipeline.store import superpoints_file, variants_file
     from pipeline.superpoints import compute_superpoints
     from pipeline.worker import training_set
 
+    monkeypatch.setattr(prototype, "VARIANT_POINTS", 1000)  # the 3000-point chair gets its 10k-point variant too
     store = Store(tmp_path)
     sid = store.push(chair, "Chair", source="c")
     kept = store.load_shape(sid).superpoints
     fresh = compute_superpoints(chair)
     assert kept is not None and np.array_equal(kept.labels, fresh.labels) and np.array_equal(kept.edges, fresh.edges)
+    assert sorted(store.load_shape(sid).variants) == ["edges0", "edges1", "labels0", "labels1", "normal0"]
     prototype._SAMPLES.clear()
     shape = store.load_shape(sid)
-    real = prototype.compute_superpoints
-
-    def cut(scan, *a, **k):  # the stored shape's own cut must come from the store; its input variants
-        if scan is shape:  # (no normals, 10k points: prototype augment=1) are other scans, cut here
-            pytest.fail("recomputed at tune time")
-        return real(scan, *a, **k)
-
-    monkeypatch.setattr(prototype, "compute_superpoints", cut)
+    no_cut = lambda *a, **k: pytest.fail("superpoints cut at tune time")  # noqa: E731
+    monkeypatch.setattr(prototype, "compute_superpoints", no_cut)
+    monkeypatch.setattr("pipeline.scan.estimate_normals", lambda *a, **k: pytest.fail("normals estimated at tune time"))
     PrototypeDetector(epochs=20).tune([shape], chair.parts)
     monkeypatch.undo()
+    monkeypatch.setattr(prototype, "VARIANT_POINTS", 1000)
 
     path = tmp_path / superpoints_file(store.shape(sid).scan_file)
+    vpath = tmp_path / variants_file(store.shape(sid).scan_file)
+    good = vpath.read_bytes()
     monkeypatch.setattr(store_module, "superpoint_cut", lambda: "another cut")
-    assert store.load_shape(sid).superpoints is None  # stale: ignored, not an error
+    assert store.load_shape(sid).superpoints is None and store.load_shape(sid).variants is None  # stale: ignored, not an error
     monkeypatch.undo()
+    monkeypatch.setattr(prototype, "VARIANT_POINTS", 1000)
+    with monkeypatch.context() as m:
+        m.setattr(prototype, "VARIANTS_VERSION", prototype.VARIANTS_VERSION + 1)
+        assert store.load_shape(sid).superpoints is not None and store.load_shape(sid).variants is None  # another variant recipe: stale
+    assert store.load_shape(sid).variants is not None
     path.write_bytes(b"not an npz")
-    assert store.load_shape(sid).superpoints is None  # damaged: ignored, not an error
+    vpath.write_bytes(good[: len(good) // 2])
+    assert store.load_shape(sid).superpoints is None and store.load_shape(sid).variants is None  # damaged: ignored, not an error
     path.unlink()
-    assert store.load_shape(sid).superpoints is None  # a store from before
+    vpath.unlink()
+    assert store.load_shape(sid).superpoints is None and store.load_shape(sid).variants is None  # a store from before
     shapes = training_set(store, Project.open(tmp_path), "Chair").shapes
-    assert shapes[0].superpoints is not None and path.is_file()  # computed once and kept
+    assert shapes[0].superpoints is not None and path.is_file() and shapes[0].variants is not None and vpath.is_file()  # computed once and kept
     assert np.array_equal(store.load_shape(sid).superpoints.labels, fresh.labels)
+    assert sorted(store.load_shape(sid).variants) == ["edges0", "edges1", "labels0", "labels1", "normal0"]
     store.remove(sid)
-    assert not path.exists()
+    assert not path.exists() and not vpath.exists()
+
+
+def test_kept_variants_tune_what_cutting_them_tunes(tmp_path, chair, monkeypatch):
+    """The kept input variants are the variants tuning would make (same estimated normals, same
+    seeded 10k sample, same superpoints): the training rows, the tuned prompt and its labels on
+    another scan are identical with and without the store's files."""
+    import pipeline.detectors.prototype as prototype
+
+    monkeypatch.setattr(prototype, "VARIANT_POINTS", 1000)
+    store = Store(tmp_path)
+    sid = store.push(chair, "Chair", source="c")
+    kept = store.load_shape(sid)
+    assert kept.variants is not None
+    cut = replace(kept, variants=None)
+    detector = PrototypeDetector(epochs=30)
+    runs = []
+    for shape in (kept, cut):
+        prototype._SAMPLES.clear()
+        rows = prototype.cached_samples(shape, chair.parts)
+        prototype._SAMPLES.clear()
+        runs.append((rows, detector.tune([shape], chair.parts)))
+    (rows_kept, prompt_kept), (rows_cut, prompt_cut) = runs
+    assert len(rows_kept[0]) > len(prototype.shape_samples(kept, kept.superpoints, chair.parts)[0])  # variant rows are in
+    for a, b in zip(rows_kept, rows_cut):
+        assert np.array_equal(a, b)
+    assert sorted(prompt_kept.tensors) == sorted(prompt_cut.tensors)
+    for key in prompt_kept.tensors:
+        assert np.array_equal(prompt_kept.tensors[key], prompt_cut.tensors[key]), key
+    assert {k: v for k, v in prompt_kept.meta.items() if k not in ("seconds", "date")} == {k: v for k, v in prompt_cut.meta.items() if k not in ("seconds", "date")}
+    other = generate("Chair", seed=4, points=2500)
+    sp = prototype.compute_superpoints(other)
+    pred_kept = prototype.predict(prompt_kept, other, sp, chair.parts)
+    pred_cut = prototype.predict(prompt_cut, other, sp, chair.parts)
+    assert all(np.array_equal(a, b) for a, b in zip(pred_kept, pred_cut))
 
 
 def test_push_takes_the_apps_prepared_superpoints(tmp_path, chair, monkeypatch):

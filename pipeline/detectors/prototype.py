@@ -134,19 +134,65 @@ VARIANT_SHARE = 0.5  # variant rows kept (a seeded sample) per row of the shape'
 # (16 StorageFurniture shapes, warm: 5.7 s CPU on their own rows, 21.0 s with every variant row)
 
 
-def input_variants(shape: Scan) -> list[Scan]:
+def input_variants(shape: Scan, normal: np.ndarray | None = None) -> list[Scan]:
     """The shape as other inputs carry it: without normals (the loader's estimated ones) and at
     VARIANT_POINTS points (when it has at least twice as many). Their superpoints are finer
     (noisy estimated normals: about 2.5x as many on StorageFurniture) or coarser (10k points:
     about half as many) than the file's, and a classifier fitted on one granularity only lost
-    7-8 mIoU at K=8 on such copies of the test shapes."""
+    7-8 mIoU at K=8 on such copies of the test shapes. `normal`: the estimated normals, when
+    kept (`variant_arrays`)."""
     from pipeline.scan import estimate_normals
 
-    out = [replace(shape, normal=estimate_normals(shape.xyz))]
+    out = [replace(shape, normal=estimate_normals(shape.xyz) if normal is None else normal)]
     if shape.n >= 2 * VARIANT_POINTS:
-        keep = np.sort(np.random.default_rng(0).choice(shape.n, VARIANT_POINTS, replace=False))
+        keep = np.sort(np.random.default_rng(VARIANT_SEED).choice(shape.n, VARIANT_POINTS, replace=False))
         arrays = {k: getattr(shape, k) for k in ("xyz", "rgb", "normal", "sem", "ins", "confirmed") if getattr(shape, k, None) is not None}
         out.append(replace(shape, **{k: np.asarray(v)[keep] for k, v in arrays.items()}))
+    return out
+
+
+VARIANT_SEED = 0  # the sparse variant's sample
+VARIANTS_VERSION = 1  # raise when `input_variants` changes: kept variant files become stale
+
+
+def variant_recipe() -> str:
+    """What the input variants are made with (the store tags kept variant files with it, beside
+    the superpoint cut): a change to any of these makes old files stale."""
+    import inspect
+    import json
+
+    from pipeline import scan as S
+
+    normals = {k: v.default for k, v in inspect.signature(S.estimate_normals).parameters.items() if v.default is not inspect.Parameter.empty}
+    return json.dumps({"version": VARIANTS_VERSION, "points": VARIANT_POINTS, "seed": VARIANT_SEED, "normals": normals,
+                       "knn_normals_max": S.KNN_NORMALS_MAX}, sort_keys=True)
+
+
+def variant_arrays(shape: Scan) -> dict[str, np.ndarray]:
+    """What tuning would compute for the shape's input variants, as arrays the store keeps beside
+    its points (`pipeline.store`, `StoredScan.variants`): the estimated normals (normal0) and each
+    variant's superpoints (labels{i}, edges{i}). Cutting them was 2 of every stored shape's 3
+    superpoint cuts at each cold tune (16 StorageFurniture shapes: 28 s CPU of a 28 s tune)."""
+    variants = input_variants(shape)
+    out = {"normal0": np.asarray(variants[0].normal, np.float32)}
+    for i, v in enumerate(variants):
+        sp = compute_superpoints(v)
+        out[f"labels{i}"], out[f"edges{i}"] = np.asarray(sp.labels, np.int32), np.asarray(sp.edges, np.int32).reshape(-1, 2)
+    return out
+
+
+def variant_superpoints(shape: Scan) -> list[tuple[Scan, Superpoints]]:
+    """`input_variants` with their superpoints: those the store kept (`StoredScan.variants`) when
+    they fit the shape, else cut here (the same arrays either way)."""
+    kept = getattr(shape, "variants", None) or {}
+    normal = kept.get("normal0")
+    if normal is None or normal.shape != (shape.n, 3) or normal.dtype != np.float32:
+        kept, normal = {}, None
+    out = []
+    for i, v in enumerate(input_variants(shape, normal)):
+        labels, edges = kept.get(f"labels{i}"), kept.get(f"edges{i}")
+        ok = labels is not None and edges is not None and labels.shape == (v.n,)
+        out.append((v, Superpoints(labels=labels, edges=edges) if ok else compute_superpoints(v)))
     return out
 
 
@@ -164,7 +210,7 @@ def cached_samples(shape: Scan, parts: Sequence[str], augment: bool = True) -> t
         return _SAMPLES[key]
     value = shape_samples(shape, shape_superpoints(shape), parts)
     if augment:
-        rows = [shape_samples(v, compute_superpoints(v), parts)[:3] for v in input_variants(shape)]
+        rows = [shape_samples(v, sp, parts)[:3] for v, sp in variant_superpoints(shape)]
         vx, vy, vw = (np.concatenate(a) for a in zip(*rows))
         keep = np.sort(np.random.default_rng(0).permutation(len(vy))[: int(VARIANT_SHARE * len(value[1]))])
         value = (np.concatenate([value[0], vx[keep]]), np.concatenate([value[1], vy[keep]]), np.concatenate([value[2], vw[keep]]), *value[3:])
