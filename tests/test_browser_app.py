@@ -14,10 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_browser import ARGS, CHROMIUM, wait_until
+from test_browser import CHROMIUM, studio_page, wait_until
 
 from app.camera import PANEL_PAD_PX, PANEL_PX, projected_extent
-from app.server import Studio
 from pipeline.demo import generate, npz_bytes, write_demo_project
 
 WIDTH, HEIGHT = 1400, 900
@@ -72,8 +71,6 @@ def choose(page, current: str, option: str) -> None:
 
 
 def test_first_screen_load_review_up_axis_and_download(tmp_path):
-    from playwright.sync_api import sync_playwright
-
     from pipeline.formats import read_label_npy
     from pipeline.orientation import up_rotation
 
@@ -83,16 +80,11 @@ def test_first_screen_load_review_up_axis_and_download(tmp_path):
     zup.write_bytes(npz_bytes(xyz=(chair.xyz.astype(np.float64) @ up_rotation("z")).astype(np.float32), rgb=chair.rgb,
                               normal=chair.normal, sem=chair.sem, ins=chair.ins))
     zup.with_suffix(".json").write_text(json.dumps({"category": "Chair", "parts": list(chair.parts)}))
-    studio = Studio(tmp_path / "demo", port=0, detector="simulated", start_worker=False).start()
     out = tmp_path / "screenshots"
     out.mkdir()
     shots: list[Path] = []
     try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-            page = browser.new_page(viewport={"width": WIDTH, "height": HEIGHT}, accept_downloads=True)
-            page.goto(f"http://127.0.0.1:{studio.port}")
-            page.get_by_text("superpoints", exact=False).first.wait_for(timeout=120000)
+        with studio_page(tmp_path / "demo", WIDTH, HEIGHT, accept_downloads=True) as (studio, page):
             view = next(iter(studio.views.values()))
             assert_inside(view, settled_shot(page, out / "1_first_open.png", shots), "first open")
 
@@ -144,9 +136,7 @@ def test_first_screen_load_review_up_axis_and_download(tmp_path):
             assert (read_label_npy(saved)["semantic_seg"] == view.session.segmentation().sem).all()
             page.get_by_text("Sent", exact=False).first.wait_for(timeout=10000)
             settled_shot(page, out / "7_downloaded.png", shots)
-            browser.close()
     finally:
-        studio.stop()
         extra = os.environ.get("PARTSLIP_SHOTS")
         if extra:
             Path(extra).mkdir(parents=True, exist_ok=True)

@@ -7,10 +7,9 @@ import json
 
 import numpy as np
 import pytest
-from test_browser import ARGS, CHROMIUM, RENDER_WAIT_MS, wait_until
+from test_browser import CHROMIUM, RENDER_WAIT_MS, studio_page, wait_until
 
 from app.picking import Camera
-from app.server import Studio
 from pipeline.atomic import atomic_write_bytes
 from pipeline.demo import generate, npz_bytes, write_demo_project
 
@@ -28,56 +27,45 @@ def visible_point_of(xyz: np.ndarray, uv: np.ndarray, depth: np.ndarray, mask: n
 
 
 def test_one_region_click_labels_a_whole_leg(tmp_path):
-    from playwright.sync_api import sync_playwright
-
     write_demo_project(tmp_path / "demo", points=20000)
     truth = generate("Chair", seed=0, points=20000)  # Chair_0 without its labels: nothing labeled yet
     path = tmp_path / "demo" / "scans" / "Chair_0.npz"
     atomic_write_bytes(path, npz_bytes(xyz=truth.xyz, rgb=truth.rgb, normal=truth.normal))
     atomic_write_bytes(path.with_suffix(".json"), json.dumps({"category": "Chair", "parts": list(truth.parts)}).encode())
-    studio = Studio(tmp_path / "demo", port=0, detector="simulated", start_worker=False).start()
     shots = tmp_path / "screenshots"
     shots.mkdir()
-    try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-            page = browser.new_page(viewport={"width": 1400, "height": 900})
-            page.goto(f"http://127.0.0.1:{studio.port}")
-            page.get_by_text("superpoints", exact=False).first.wait_for(timeout=120000)
-            wait_until(lambda: any(v.session is not None and v.session.levels for v in studio.views.values()), 120, "the region levels")
-            view = next(v for v in studio.views.values() if v.session is not None)
-            assert (view.session.sem == -1).all() and view.tool == "region"
-            page.get_by_text("Ctrl+click = take the region", exact=False).first.wait_for(timeout=10000)
-            page.get_by_role("button", name="3 leg", exact=True).click()
-            wait_until(lambda: view.active_part == 2, 10, "active part leg")
-            page.wait_for_timeout(RENDER_WAIT_MS)
-            page.screenshot(path=shots / "1_unlabeled.png")
+    print(f"screenshots: {shots}")
+    with studio_page(tmp_path / "demo") as (studio, page):
+        wait_until(lambda: any(v.session is not None and v.session.levels for v in studio.views.values()), 120, "the region levels")
+        view = next(v for v in studio.views.values() if v.session is not None)
+        assert (view.session.sem == -1).all() and view.tool == "region"
+        page.get_by_text("Ctrl+click = take the region", exact=False).first.wait_for(timeout=10000)
+        page.get_by_role("button", name="3 leg", exact=True).click()
+        wait_until(lambda: view.active_part == 2, 10, "active part leg")
+        page.wait_for_timeout(RENDER_WAIT_MS)
+        page.screenshot(path=shots / "1_unlabeled.png")
 
-            cam = view.client.camera
-            camera = Camera.from_wxyz(cam.position, cam.wxyz, cam.fov, cam.aspect)
-            xyz = view.info.scan.xyz
-            uv, depth = camera.project(xyz)
-            legs = np.unique(truth.ins[truth.sem == truth.parts.index("leg")])
-            target, leg = None, None
-            for leg in legs:
-                target = visible_point_of(xyz, uv, depth, (truth.sem == 2) & (truth.ins == leg))
-                if target is not None:
-                    break
-            assert target is not None, "no leg in view"
-            box = page.locator("canvas").first.bounding_box()
-            version = view.session.version
-            page.mouse.click(box["x"] + uv[target, 0] * box["width"], box["y"] + uv[target, 1] * box["height"])
-            wait_until(lambda: view.session.version > version, 20, "the region click")
-            assert view.session.version == version + 1  # one click, one undo step
-            got = view.session.ins == view.session.ins[target]
-            whole = (truth.sem == 2) & (truth.ins == leg)
-            assert (got & whole).sum() / whole.sum() > 0.95  # the whole leg ...
-            assert (got & whole).sum() / got.sum() > 0.8  # ... and little else (its wheel joins it)
-            assert (view.session.sem[got] == 2).all()
-            page.get_by_text("next click: instance", exact=False).first.wait_for(timeout=10000)
-            page.wait_for_timeout(3000)
-            page.screenshot(path=shots / "2_region_click.png")
-            browser.close()
-    finally:
-        studio.stop()
-        print(f"screenshots: {shots}")
+        cam = view.client.camera
+        camera = Camera.from_wxyz(cam.position, cam.wxyz, cam.fov, cam.aspect)
+        xyz = view.info.scan.xyz
+        uv, depth = camera.project(xyz)
+        legs = np.unique(truth.ins[truth.sem == truth.parts.index("leg")])
+        target, leg = None, None
+        for leg in legs:
+            target = visible_point_of(xyz, uv, depth, (truth.sem == 2) & (truth.ins == leg))
+            if target is not None:
+                break
+        assert target is not None, "no leg in view"
+        box = page.locator("canvas").first.bounding_box()
+        version = view.session.version
+        page.mouse.click(box["x"] + uv[target, 0] * box["width"], box["y"] + uv[target, 1] * box["height"])
+        wait_until(lambda: view.session.version > version, 20, "the region click")
+        assert view.session.version == version + 1  # one click, one undo step
+        got = view.session.ins == view.session.ins[target]
+        whole = (truth.sem == 2) & (truth.ins == leg)
+        assert (got & whole).sum() / whole.sum() > 0.95  # the whole leg ...
+        assert (got & whole).sum() / got.sum() > 0.8  # ... and little else (its wheel joins it)
+        assert (view.session.sem[got] == 2).all()
+        page.get_by_text("next click: instance", exact=False).first.wait_for(timeout=10000)
+        page.wait_for_timeout(3000)
+        page.screenshot(path=shots / "2_region_click.png")
