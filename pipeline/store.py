@@ -255,7 +255,8 @@ def _checked_superpoints(labels: np.ndarray, edges: np.ndarray, n: int) -> Super
 # The prototype's input variants of a pushed scan (`pipeline.detectors.prototype.input_variants`:
 # estimated normals, a 10k-point sample) and their superpoints are kept the same way
 # (labels/scans/<digest>.variants.npz, tagged with the cut and the variants' recipe): cutting them
-# again was 2 of 3 cuts per stored shape at every cold tune (16 shapes: 27.5 s of it, issue 11).
+# again was 2 of 3 cuts per stored shape at every cold tune (issue 11, `bench detect`, 16 shapes: 37.8 s
+# CPU before, 9.1 s after; the push pays instead, about 1.8 s CPU more per 50k-point shape).
 VARIANTS_SUFFIX = ".variants.npz"
 
 

@@ -172,7 +172,8 @@ def variant_arrays(shape: Scan) -> dict[str, np.ndarray]:
     """What tuning would compute for the shape's input variants, as arrays the store keeps beside
     its points (`pipeline.store`, `StoredScan.variants`): the estimated normals (normal0) and each
     variant's superpoints (labels{i}, edges{i}). Cutting them was 2 of every stored shape's 3
-    superpoint cuts at each cold tune (16 StorageFurniture shapes: 28 s CPU of a 28 s tune)."""
+    superpoint cuts at each cold tune (`bench detect`, 16 StorageFurniture shapes from a store:
+    37.8 s CPU before, 9.1 s with them kept)."""
     variants = input_variants(shape)
     out = {"normal0": np.asarray(variants[0].normal, np.float32)}
     for i, v in enumerate(variants):
