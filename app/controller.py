@@ -307,7 +307,7 @@ class Controller(ToolActions, ReviewActions, OrientActions):
         with session.lock:
             version, scan = session.version, replace(session.labeled_scan(), category=category)
             confirmed = session.confirmed_mask()  # tuning weighs what the user set or confirmed
-        shape_id = self._store().push(scan, category, source=view.key, confirmed=confirmed)
+        shape_id = self._store().push(scan, category, source=view.key, confirmed=confirmed, variants=False)  # the worker keeps them
         self._pushed_versions[view.key] = version
         self.emit_all("scans")
         self.emit_all("store")

@@ -420,7 +420,7 @@ class Store:
 
     def push(
         self, scan: Scan, category: str | None = None, source: str | None = None, who: str | None = None,
-        confirmed: np.ndarray | None = None, superpoints: Superpoints | None = None,
+        confirmed: np.ndarray | None = None, superpoints: Superpoints | None = None, variants: bool = True,
     ) -> int:
         """Store a labeled scan and enqueue tuning for its category; returns the shape id.
 
@@ -429,7 +429,9 @@ class Store:
         label the user set or confirmed (None: all of them); it is saved in the label file and
         handed back by `load_shape` (`StoredScan.confirmed`), so tuning can weigh them more and
         not teach the unconfirmed rest as "other". The scan's superpoints (`superpoints`, e.g. the
-        app's prepared ones, else computed here) are kept beside its points for tuning.
+        app's prepared ones, else computed here) are kept beside its points for tuning, and so are
+        the prototype's input variants unless `variants` is False (the app's Push: about 2 s of CPU
+        per 50k points the user need not wait for; the worker's next tune backfills them).
         """
         category = check_category(category or scan.category or "")
         source = source if source is not None else (scan.source or None)
@@ -453,7 +455,8 @@ class Store:
 
         scan_rel = self._write_scan(scan)
         self._keep_superpoints(scan, scan_rel, superpoints)
-        self._keep_variants(scan, scan_rel)
+        if variants:
+            self._keep_variants(scan, scan_rel)
         label_rel = f"labels/l-{uuid.uuid4().hex}.npz"
         atomic_save_npz(self.folder / label_rel, sem=sem, ins=ins, parts=np.array(parts, dtype=str), **extra)
 
@@ -495,7 +498,8 @@ class Store:
         if not (self.folder / scan_rel).exists():  # a concurrent remove of an identical scan took it
             self._write_scan(scan)
             self._keep_superpoints(scan, scan_rel, superpoints)
-            self._keep_variants(scan, scan_rel)
+            if variants:
+                self._keep_variants(scan, scan_rel)
         return shape_id
 
     def _keep_superpoints(self, scan: Scan, scan_rel: str, superpoints: Superpoints | None) -> None:

@@ -400,3 +400,22 @@ def test_push_takes_the_apps_prepared_superpoints(tmp_path, chair, monkeypatch):
     monkeypatch.setattr(store_module, "compute_superpoints", lambda *a, **k: pytest.fail("cut again"))
     sid = Store(tmp_path).push(chair, "Chair", source="c", superpoints=sp)
     assert np.array_equal(Store(tmp_path).load_shape(sid).superpoints.labels, sp.labels)
+
+
+def test_the_apps_push_leaves_the_variants_to_the_worker(tmp_path, chair, monkeypatch):
+    """The app's Push (`variants=False`) does not make the user wait for the input variants' cuts:
+    the shape is stored without them and the worker's next tuning keeps them."""
+    import pipeline.detectors.prototype as prototype
+    from pipeline.project import Project
+    from pipeline.store import variants_file
+    from pipeline.worker import training_set
+
+    monkeypatch.setattr(prototype, "VARIANT_POINTS", 1000)
+    store = Store(tmp_path)
+    with monkeypatch.context() as m:
+        m.setattr(prototype, "variant_arrays", lambda *a, **k: pytest.fail("variants cut at push time"))
+        sid = store.push(chair, "Chair", source="c", variants=False)
+    vpath = tmp_path / variants_file(store.shape(sid).scan_file)
+    assert not vpath.exists() and store.load_shape(sid).variants is None
+    training_set(store, Project.open(tmp_path), "Chair")
+    assert vpath.is_file() and sorted(store.load_shape(sid).variants) == ["edges0", "edges1", "labels0", "labels1", "normal0"]
