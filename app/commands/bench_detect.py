@@ -3,7 +3,7 @@ peak memory of Grounding DINO / OWLv2 at their published sizes.
 
 Prototype (the default detector, no weights): tune on --shapes stored shapes of one category
 (../shared/data/fused when present, demo scans otherwise) twice, cold (each shape's superpoints
-computed, as for shapes that come without them), from a store (the superpoints kept at push time,
+computed, as for shapes that come without them), from a store (the superpoints and input variants kept in it,
 loaded with the shapes: a worker's first job) and warm (cached in the process), then
 propose on a prepared --points scan of the same category (views and superpoints done: what the app
 does on Propose). Targets: tune <= 10 s, propose <= 0.3 s. Wall seconds beside CPU seconds (this
@@ -108,7 +108,7 @@ def bench_prototype(args: argparse.Namespace) -> dict:
         "targets_s": TARGETS,
     }
     print(f"prototype detector: tune on {len(shapes)} stored shapes of {source}; propose on a prepared {held.n:,}-point scan")
-    rows = (("tune (cold, scans: superpoints computed)", "tune_cold", "tune"), ("tune (cold, from the store: superpoints kept at push)", "tune_cold_store", "tune"),
+    rows = (("tune (cold, scans: superpoints computed)", "tune_cold", "tune"), ("tune (cold, from the store: superpoints and input variants kept)", "tune_cold_store", "tune"),
             ("tune (warm)", "tune_warm", "tune"), ("propose", "propose", "propose"))
     print(f"  push {len(shapes)} shapes into a store (superpoints computed there): {store_row['push']['wall_s']:.3f} s wall {store_row['push']['cpu_s']:.3f} s cpu")
     for label, key, target in rows:
