@@ -49,6 +49,26 @@ ASSIGN_CHUNK = 65_536
 # kNN queries on 2 threads: each query point's answer is computed alone, so the result is the
 # same on any number of threads (unlike cut pursuit's).
 KNN_WORKERS = 2
+# Sparse scans (issue 11): below DENSE_POINTS points the merge size (min_size) shrinks with the
+# point count, down to SPARSE_MIN_SIZE: a piece of a surface holds fewer points the sparser the
+# scan (scans are unit-sphere normalized: the count is the density), and with min_size=10 a
+# 10k-point scan's handles were cut off their doors and then merged back. Majority-label
+# ("oracle": each superpoint labeled with its true majority part) mIoU on the dev split's 16
+# StorageFurniture test shapes: 84.3 at 50k, 59.4 at 10k; min_size 2 at 10k: 66.3. A smaller k
+# at 10k lifted the oracle further ((k, min_size) = (6, 2) 77.0, (3, 2) 84.4) but the detector
+# labeled its fragments worse (StorageFurniture at 10k, K=8 seed 0: k=3 35.9, k=6 36.9, k=10
+# 42.7 mIoU). Lower reg did not help (0.022: oracle 60.4). Scans of DENSE_POINTS points or more
+# are cut exactly as before.
+DENSE_POINTS = 50_000
+SPARSE_MIN_SIZE = 2
+
+
+def sparse_min_size(n: int, min_size: int, dense_points: int = DENSE_POINTS, least: int = SPARSE_MIN_SIZE) -> int:
+    """The merge size for a scan of n points: `min_size` from `dense_points` points on, below it
+    scaled by n / dense_points (at least `least`, never above `min_size`)."""
+    if dense_points <= 0 or n >= dense_points:
+        return min_size
+    return min(min_size, max(least, round(min_size * n / dense_points)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -102,6 +122,8 @@ def compute_superpoints(
     min_size: int = 10,
     position_weight: float = POSITION_WEIGHT,
     max_points: int = CUT_POINTS,
+    dense_points: int = DENSE_POINTS,
+    sparse_least: int = SPARSE_MIN_SIZE,
     progress: Callable[[float, str], None] | None = None,
     cut_with: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> Superpoints:
@@ -110,6 +132,7 @@ def compute_superpoints(
     Scans of more than `max_points` points are cut on a voxel subsample of about that many points
     and every point then joins the best-fitting superpoint among its nearest sampled points
     (`assign_to_samples`), so the cost grows linearly with the scan instead of as N^1.5.
+    Scans of fewer than `dense_points` points merge smaller pieces (`sparse_min_size`).
     `progress(fraction, text)` hears of each stage (the app's progress bar). `cut_with` runs
     `cut` (same arguments, same result; default: `cut` itself; the app's preparation passes
     pipeline.apart.cut_apart, which runs it in the cut worker process: cut pursuit holds the GIL).
@@ -123,7 +146,7 @@ def compute_superpoints(
     values = np.hstack([features, position_weight * scan.xyz]) if position_weight else features
     if n <= max_points:
         report(0.0, f"superpoints of {n:,} points")
-        labels, edges = cut_with(scan.xyz, features, values, reg, k, min_size)
+        labels, edges = cut_with(scan.xyz, features, values, reg, k, sparse_min_size(n, min_size, dense_points, sparse_least))
         report(1.0, "superpoints done")
         return Superpoints(labels, adjacency(labels, edges) if edges.size else np.zeros((0, 2), np.int32))
     report(0.0, f"sampling {max_points:,} of {n:,} points")

@@ -78,7 +78,7 @@ def test_small_components_merged_into_most_tied_neighbour():
     speck = np.argsort(np.linalg.norm(uv - [0.3, 0.5], axis=1))[:6]  # 6 points of another color
     rgb[speck] = [0, 0, 0]
     scan = make_scan(xyz, rgb, np.tile([0.0, 0.0, 1.0], (900, 1)))
-    sp = compute_superpoints(scan, min_size=10)
+    sp = compute_superpoints(scan, min_size=10, dense_points=0)  # min_size as given (no sparse-scan scaling)
     assert_valid(sp, scan.n)
     assert np.bincount(sp.labels).min() > 10
     assert len(np.unique(sp.labels[speck])) == 1
@@ -249,3 +249,61 @@ def test_partition_is_identical_across_runs_and_thread_counts(monkeypatch):
         env = {**os.environ, "OPENBLAS_NUM_THREADS": threads, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
         out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
         assert out.stdout.strip() == here, f"{threads} BLAS/OpenMP threads gave another partition"
+
+
+# ---------------------------------------------------------------- sparse scans (issue 11)
+def cabinet_front(points: int, seed: int = 0):
+    """A closed box (part 0) with a bar handle (part 1) on its front face, one color, surfaces
+    sampled uniformly: the handle gets about 0.6% of the points (57-69 of 10k)."""
+    rng = np.random.default_rng(seed)
+
+    def faces(lo, hi, front_only=False):
+        out = []
+        for a in range(3):
+            for sign in (-1.0, 1.0):
+                flo, fhi = np.array(lo, float), np.array(hi, float)
+                (fhi if sign < 0 else flo)[a] = (flo if sign < 0 else fhi)[a]
+                normal = np.eye(3)[a] * sign
+                if not front_only or normal[2] >= 0:
+                    out.append((flo, fhi, normal))
+        return out
+
+    rects = [(f, 0) for f in faces((-0.4, -0.6, -0.5), (0.4, 0.6, 0.0))] + [(f, 1) for f in faces((0.28, -0.12, 0.0), (0.31, 0.12, 0.03), True)]
+    area = np.array([np.prod(np.delete(hi - lo, np.argmax(np.abs(n)))) for (lo, hi, n), _ in rects])
+    which = rng.choice(len(rects), points, p=area / area.sum())
+    xyz, normal, sem = np.empty((points, 3)), np.empty((points, 3)), np.empty(points, np.int32)
+    for i, ((lo, hi, n), part) in enumerate(rects):
+        at = which == i
+        xyz[at], normal[at], sem[at] = lo + rng.random((int(at.sum()), 3)) * (hi - lo), n, part
+    return make_scan(xyz.astype(np.float32), np.full((points, 3), 150, np.uint8), normal.astype(np.float32), sem=sem, ins=sem)
+
+
+def handle_iou(scan, sp) -> float:
+    """IoU of the handle when each superpoint takes its majority part (what labeling can reach)."""
+    pred = majority(sp.labels, scan.sem, sp.count)[sp.labels] == 1
+    handle = scan.sem == 1
+    return float((pred & handle).sum() / (pred | handle).sum())
+
+
+def test_sparse_merge_size_scales_with_the_point_count():
+    from pipeline.superpoints import DENSE_POINTS, sparse_min_size
+
+    assert sparse_min_size(DENSE_POINTS, 10) == sparse_min_size(1_000_000, 10) == 10  # dense scans: as before
+    assert sparse_min_size(DENSE_POINTS // 2, 10) == 5 and sparse_min_size(10_000, 10) == 2
+    assert sparse_min_size(100, 10) == 2 and sparse_min_size(10_000, 1) == 1  # at least 2, never above min_size
+    assert sparse_min_size(10_000, 10, dense_points=0) == 10  # off
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_10k_point_scan_keeps_its_handle_apart(seed):
+    sparse = cabinet_front(10_000, seed)
+    # as the 10k scan was cut before (min_size 10 at any density), the handle merged into the box
+    # (IoU 0.54 and 0.42 here); merging only pieces of 2 points or fewer keeps it (0.65, 0.67)
+    before, now = handle_iou(sparse, compute_superpoints(sparse, dense_points=0)), handle_iou(sparse, compute_superpoints(sparse))
+    assert before < 0.55 and now > 0.6 and now > before + 0.1
+
+
+def test_a_dense_scan_is_cut_exactly_as_before():
+    scan, _ = color_scan()  # 1600 points: dense when dense_points is at most that
+    a, b = compute_superpoints(scan, dense_points=scan.n), compute_superpoints(scan, dense_points=0)
+    assert np.array_equal(a.labels, b.labels) and np.array_equal(a.edges, b.edges)
