@@ -25,17 +25,20 @@ from tests.copies import KINDS, write_copy
 
 
 def cache_superpoints(folder: Path) -> None:
-    """Remember compute_superpoints' output on disk, keyed by the scan's points and normals."""
+    """Remember compute_superpoints' output on disk, keyed by the scan's points, normals and colors
+    and the superpoint parameters (pipeline.store.superpoint_cut)."""
     import pipeline.detectors.prototype as prototype
     import pipeline.superpoints as superpoints
+    from pipeline.store import superpoint_cut
 
     compute = superpoints.compute_superpoints
+    cut = superpoint_cut().encode()  # before the patch below: it reads compute_superpoints' defaults
     folder.mkdir(parents=True, exist_ok=True)
 
     def cached(scan, *args, **kwargs):
         if args or kwargs:
             return compute(scan, *args, **kwargs)
-        digest = hashlib.sha1(scan.xyz.tobytes() + scan.normal.tobytes() + scan.rgb.tobytes()).hexdigest()
+        digest = hashlib.sha1(cut + scan.xyz.tobytes() + scan.normal.tobytes() + scan.rgb.tobytes()).hexdigest()
         path = folder / f"{digest}.npz"
         if path.is_file():
             with np.load(path, allow_pickle=False) as z:
