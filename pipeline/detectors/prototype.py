@@ -232,6 +232,7 @@ def facing(m: Moments, rot: np.ndarray) -> np.ndarray:
 
 
 FACING_NEAREST = 3  # a candidate's facing score: mean distance to this many nearest stored shapes'
+FACING_COLUMNS = np.array([2, 3])  # +y, -y only: see orient()
 
 
 def orient(tensors: dict[str, np.ndarray], m: Moments) -> tuple[np.ndarray, float]:
@@ -267,8 +268,8 @@ def orient(tensors: dict[str, np.ndarray], m: Moments) -> tuple[np.ndarray, floa
         scores[i] = weight @ np.sqrt(np.maximum(d2.min(axis=1), 0))
     fit = scores
     if "facing" in tensors:  # both terms relative to their median over the candidates
-        ref_facing = tensors["facing"].astype(np.float64)
-        face = np.array([np.sort(np.linalg.norm(ref_facing - facing(m, rot), axis=1))[:FACING_NEAREST].mean() for rot in cands])
+        ref_facing = tensors["facing"].astype(np.float64)[:, FACING_COLUMNS]
+        face = np.array([np.sort(np.linalg.norm(ref_facing - facing(m, rot)[FACING_COLUMNS], axis=1))[:FACING_NEAREST].mean() for rot in cands])
         scores = fit / max(np.median(fit), 1e-12) + face / max(np.median(face), 1e-12)
     best = int(np.argmin(scores))
     if fit[best] >= ORIENT_MARGIN * fit[0]:  # the margin on the descriptors' fit alone: a canonical scan keeps its frame as before
