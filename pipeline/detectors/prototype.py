@@ -232,7 +232,13 @@ def facing(m: Moments, rot: np.ndarray) -> np.ndarray:
 
 
 FACING_NEAREST = 3  # a candidate's facing score: mean distance to this many nearest stored shapes'
-FACING_COLUMNS = np.array([2, 3])  # +y, -y only: see orient()
+# Which of facing's shares (+x, -x, +y, -y, +z, -z) the score compares. Only +y and -y (so the
+# turn about the up axis is left to the descriptors) fixed the one narrow deep cabinet of the dev
+# split whose large sides drew the front 90 degrees off (StorageFurniture point accuracy, K=8
+# seeds 1-2: z-up 0.681 -> 0.726, rotated 0.676 -> 0.699; Table, Bottle, canonical unchanged),
+# but lost the front of the demo cabinets and kettles (tests/test_canonical.py: z-up kettle 0.84
+# of labels right against 0.95 upright), so all six stay.
+FACING_COLUMNS = np.arange(6)
 
 
 def orient(tensors: dict[str, np.ndarray], m: Moments) -> tuple[np.ndarray, float]:
