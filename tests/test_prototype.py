@@ -178,7 +178,9 @@ def test_two_touching_boxes_of_one_part_give_two_instances():
     prompt = detector.tune(train, ["door"])
     assert "edge_w0" in prompt.tensors  # the shapes had adjacent same-part instances to learn from
     test = two_doors(9)
-    scene = Scene(scan=test, views=None, superpoints=compute_superpoints(test))
+    # cut as a dense scan (min_size 10): with the sparse-scan merge size of its 4000 points (2), the
+    # contrast at the end (connected components join the doors) found more than one component
+    scene = Scene(scan=test, views=None, superpoints=compute_superpoints(test, dense_points=0))
     seg = detector.segment(scene, ["door"], prompt)
     size = np.bincount(seg.ins[seg.ins >= 0], minlength=len(seg.instance_part))
     big = (seg.instance_part == 0) & (size > 0.2 * (test.sem == 0).sum())  # not stray misclassified bits
