@@ -279,6 +279,13 @@ def facing(m: Moments, rot: np.ndarray) -> np.ndarray:
 
 
 FACING_NEAREST = 3  # a candidate's facing score: mean distance to this many nearest stored shapes'
+# Which of facing's shares (+x, -x, +y, -y, +z, -z) the score compares. Only +y and -y (so the
+# turn about the up axis is left to the descriptors) fixed the one narrow deep cabinet of the dev
+# split whose large sides drew the front 90 degrees off (StorageFurniture point accuracy, K=8
+# seeds 1-2: z-up 0.681 -> 0.726, rotated 0.676 -> 0.699; Table, Bottle, canonical unchanged),
+# but lost the front of the demo cabinets and kettles (tests/test_canonical.py: z-up kettle 0.84
+# of labels right against 0.95 upright), so all six stay.
+FACING_COLUMNS = np.arange(6)
 
 
 def orient(tensors: dict[str, np.ndarray], m: Moments) -> tuple[np.ndarray, float]:
@@ -314,8 +321,8 @@ def orient(tensors: dict[str, np.ndarray], m: Moments) -> tuple[np.ndarray, floa
         scores[i] = weight @ np.sqrt(np.maximum(d2.min(axis=1), 0))
     fit = scores
     if "facing" in tensors:  # both terms relative to their median over the candidates
-        ref_facing = tensors["facing"].astype(np.float64)
-        face = np.array([np.sort(np.linalg.norm(ref_facing - facing(m, rot), axis=1))[:FACING_NEAREST].mean() for rot in cands])
+        ref_facing = tensors["facing"].astype(np.float64)[:, FACING_COLUMNS]
+        face = np.array([np.sort(np.linalg.norm(ref_facing - facing(m, rot)[FACING_COLUMNS], axis=1))[:FACING_NEAREST].mean() for rot in cands])
         scores = fit / max(np.median(fit), 1e-12) + face / max(np.median(face), 1e-12)
     best = int(np.argmin(scores))
     if fit[best] >= ORIENT_MARGIN * fit[0]:  # the margin on the descriptors' fit alone: a canonical scan keeps its frame as before
