@@ -1,15 +1,25 @@
-"""PartNet evaluation protocol: semantic mIoU and instance mAP at IoU 0.5, per category.
+"""PartNet-Ensembled evaluation protocol: semantic mIoU and instance mAP at IoU 0.5, per category.
 
-- Part IoU is accumulated over all shapes of a category (intersections and unions summed, not
-  averaged per shape); category mIoU is the mean over its parts.
-- A part that occurs neither in the ground truth nor in any prediction of the category has no
-  defined IoU or AP and is left out of the means (PartNet-Mobility lacks some parts, e.g. Kettle
-  spouts). A part that is predicted but never in the ground truth scores IoU 0 and AP 0.
-- Ground truth -1 ("other") is a real class: predicting part j there is a false positive for j.
-- AP per part: predicted instances of all shapes ranked by score, a prediction is a true positive
+`protocol="official"` (the default; what `partslip eval` reports) is the few-shot papers' own
+evaluation code. The PartSLIP repository (Colin97/PartSLIP) ships none; its authors' PartSLIP++
+(zyc00/PartSLIP2, `eval/semantic_eval.py`, `eval/eval_utils.py: eval_per_class_ap, compute_ap`)
+and PartSTAD (`src/sp_utils.py: compute_iou, logging`), whose 8-shot figures issue 11 targets,
+compute:
+- Part IoU per shape, only on the shapes whose ground truth has the part (`if (gt_sem_label ==
+  i).sum() == 0: continue`; PartSTAD: `if gt_i != 0`), averaged over those shapes; category mIoU
+  is the mean over the parts that occur in some test shape's ground truth. A part predicted on a
+  shape without it costs nothing there; a part in no test shape's ground truth is left out.
+- AP per part over all shapes' predicted instances ranked by score (a prediction is a true positive
   when it has IoU > 0.5 with a same-part ground-truth instance of its shape not matched yet by a
-  higher-scored prediction (greedy, as in VOC/PartNet); all-point interpolated AP.
-- Overall = mean over categories of their mIoU / mAP.
+  higher-scored one); parts with no ground-truth instance are left out (`ap_valids[i] = False`),
+  parts with some but no prediction score 0; AP is PartNet's 101-point interpolation with
+  precision 1 at recall 0 (`compute_ap`).
+
+`protocol="pooled"` (this project's metric before issue 11's check, kept for comparisons and for a
+single shape's review): part IoU accumulated over all shapes (intersections and unions summed);
+a part predicted but never in the ground truth scores IoU 0 and AP 0; all-point interpolated AP.
+Both: ground truth -1 ("other") is a real class (predicting part j there is a false positive for
+j); a part neither in the ground truth nor predicted is left out; overall = mean over categories.
 """
 
 from __future__ import annotations
@@ -84,6 +94,20 @@ def evaluate_shape(gt_sem: np.ndarray, gt_ins: np.ndarray, pred: Segmentation, n
     )
 
 
+def partnet_ap(scores: np.ndarray, tp: np.ndarray, positives: int) -> float:
+    """PartNet's AP (`eval_utils.compute_ap`, n_bins=100): the mean over recall 0, 0.01, .., 1 of
+    the best precision at that recall or above, with precision 1 at recall 0; 0 without predictions."""
+    if positives == 0 or len(tp) == 0:
+        return 0.0
+    hits = np.asarray(tp, bool)[np.argsort(-np.asarray(scores, np.float64), kind="stable")]
+    ctp, cfp = np.cumsum(hits), np.cumsum(~hits)
+    recall = np.r_[0.0, ctp / positives]
+    precision = np.r_[1.0, ctp / (ctp + cfp)]
+    best = np.maximum.accumulate(precision[::-1])[::-1]  # best precision at this recall or above
+    at = np.searchsorted(recall, np.linspace(0.0, 1.0, 101) - 1e-12)  # first index with recall >= t
+    return float(np.where(at < len(recall), best[np.minimum(at, len(recall) - 1)], 0.0).mean())
+
+
 def average_precision(scores: np.ndarray, tp: np.ndarray, positives: int) -> float:
     """All-point interpolated AP (VOC 2010+): area under the monotone precision envelope."""
     if positives == 0:
@@ -104,11 +128,21 @@ class CategoryMetrics:
 
     parts: tuple[str, ...]
     shapes: list[ShapeResult] = field(default_factory=list)
+    protocol: str = "official"  # or "pooled" (see the module docstring)
 
     def add(self, result: ShapeResult) -> None:
         self.shapes.append(result)
 
     def summary(self) -> dict:
+        """Per-part IoU/AP and their means under `protocol`, plus the other protocol's means
+        (`miou_pooled`/`map50_pooled` or `miou_official`/`map50_official`)."""
+        main = self._summary(self.protocol)
+        other = "pooled" if self.protocol == "official" else "official"
+        side = self._summary(other)
+        main[f"miou_{other}"], main[f"map50_{other}"] = side["miou"], side["map50"]
+        return main
+
+    def _summary(self, protocol: str) -> dict:
         j = len(self.parts)
         inter = sum((s.intersection for s in self.shapes), np.zeros(j))
         union = sum((s.union for s in self.shapes), np.zeros(j))
@@ -118,10 +152,18 @@ class CategoryMetrics:
         tp = np.concatenate([s.pred_tp for s in self.shapes]) if self.shapes else np.zeros(0, bool)
         per_part = {}
         for p, name in enumerate(self.parts):
-            predicted = bool((part == p).any())
-            if union[p] == 0 and gt[p] == 0 and not predicted:
-                continue  # absent from ground truth and predictions: undefined, left out
             mine = part == p
+            if protocol == "official":
+                having = [s for s in self.shapes if s.gt_count[p] > 0]
+                if not having:
+                    continue  # in no shape's ground truth: left out
+                per_part[name] = {
+                    "iou": 100.0 * float(np.mean([s.intersection[p] / max(s.union[p], 1) for s in having])),
+                    "ap50": 100.0 * partnet_ap(score[mine], tp[mine], int(gt[p])),
+                }
+                continue
+            if union[p] == 0 and gt[p] == 0 and not mine.any():
+                continue  # absent from ground truth and predictions: undefined, left out
             per_part[name] = {
                 "iou": 100.0 * inter[p] / union[p] if union[p] else 0.0,
                 "ap50": 100.0 * average_precision(score[mine], tp[mine], int(gt[p])),

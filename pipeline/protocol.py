@@ -115,6 +115,7 @@ class Grid:
             summaries[c] = {
                 "miou": float(np.mean([p[c]["miou"] for p in per])),
                 "map50": float(np.mean([p[c]["map50"] for p in per])),
+                **{k: float(np.mean([p[c][k] for p in per])) for k in ("miou_pooled", "map50_pooled") if k in per[0][c]},
                 "shapes": per[0][c]["shapes"],
                 "parts": {
                     name: {
@@ -126,7 +127,8 @@ class Grid:
         seconds = {s: float(np.mean([r.seconds_per_shape()[s] for r in reps])) for s in reps[0].seconds_per_shape()} if reps else {}
         tune = {c: float(np.mean([r.tune_seconds.get(c, 0.0) for r in reps])) for c in cats}
         spread = {c: float(np.std([p[c]["miou"] for p in per])) for c in cats}
-        return {"overall": overall(summaries), "categories": summaries, "seconds_per_shape": seconds, "tune_seconds": tune, "miou_std_over_seeds": spread}
+        pooled = overall({c: {**v, "miou": v.get("miou_pooled", 0.0), "map50": v.get("map50_pooled", 0.0)} for c, v in summaries.items()})
+        return {"overall": overall(summaries), "overall_pooled": pooled, "categories": summaries, "seconds_per_shape": seconds, "tune_seconds": tune, "miou_std_over_seeds": spread}
 
     def common(self) -> list[str]:
         sets = [set(self.row(k)["categories"]) for k in self.shots()]

@@ -127,7 +127,7 @@ def review(scan: Scan, sem: np.ndarray, ins: np.ndarray | None = None) -> Review
         raise ScanError(f"{scan.source or 'scan'}: the prediction has {sem.shape[0]:,} labels for {scan.n:,} points")
     pred_ins = np.full(scan.n, -1, np.int32) if ins is None else np.asarray(ins, np.int32)
     gt_ins = scan.ins if scan.ins is not None else np.full(scan.n, -1, np.int32)
-    metrics = CategoryMetrics(scan.parts)
+    metrics = CategoryMetrics(scan.parts, protocol="pooled")  # one shape: a part predicted but absent shows 0
     metrics.add(evaluate_shape(scan.sem, gt_ins, _segmentation(sem, pred_ins, scan.parts), len(scan.parts)))
     summary = metrics.summary()
     ap50 = None if ins is None else {p: float(v["ap50"]) for p, v in summary["parts"].items()}

@@ -93,7 +93,7 @@ def test_oracle_boxes_score_high_and_variants_share_the_scenes(data):
     assert set(voting) == {"overall", "categories", "seconds_per_shape"}
     assert set(voting["categories"]) == {"Chair", "Kettle"}
     chair = voting["categories"]["Chair"]
-    assert chair["shapes"] == 2 and set(chair) == {"miou", "map50", "shapes", "parts"}
+    assert chair["shapes"] == 2 and set(chair) == {"miou", "map50", "miou_pooled", "map50_pooled", "shapes", "parts"}
     assert all(set(p) == {"iou", "ap50"} for p in chair["parts"].values())
     assert 0 <= voting["overall"]["miou"] <= 100 and voting["overall"]["miou"] > 40
     assert set(voting["seconds_per_shape"]) == {"load", "views", "superpoints", "detect", "lifting"}

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.metrics import CategoryMetrics, average_precision, evaluate_shape, overall
+from pipeline.metrics import CategoryMetrics, average_precision, evaluate_shape, overall, partnet_ap
 from pipeline.segmentation import Segmentation
 
 
@@ -28,8 +28,8 @@ def test_iou_counts_other_as_false_positive():
     assert r.union.tolist() == [4, 1, 0]  # the point predicted as "a" on "other" is in a's union
 
 
-def test_category_iou_is_accumulated_over_shapes_and_absent_parts_are_left_out():
-    cat = CategoryMetrics(parts=("a", "b", "c"))
+def test_pooled_category_iou_is_accumulated_over_shapes_and_absent_parts_are_left_out():
+    cat = CategoryMetrics(parts=("a", "b", "c"), protocol="pooled")
     # shape 1: a is 1/2; shape 2: a is 3/3. Accumulated: 4/5 = 80, not the mean of 50 and 100.
     cat.add(evaluate_shape(np.array([0, 0, 1]), np.array([0, 0, 1]), seg([0, -1, 1], [0, -1, 1], [0, 1], [1, 1]), 3))
     cat.add(evaluate_shape(np.array([0, 0, 0, 1]), np.array([0, 0, 0, 1]), seg([0, 0, 0, -1], [0, 0, 0, -1], [0], [1]), 3))
@@ -41,8 +41,8 @@ def test_category_iou_is_accumulated_over_shapes_and_absent_parts_are_left_out()
     assert s["shapes"] == 2
 
 
-def test_predicted_but_absent_part_scores_zero():
-    cat = CategoryMetrics(parts=("a", "b"))
+def test_pooled_predicted_but_absent_part_scores_zero():
+    cat = CategoryMetrics(parts=("a", "b"), protocol="pooled")
     cat.add(evaluate_shape(np.array([0, 0]), np.array([0, 0]), seg([0, 1], [0, 1], [0, 1], [0.9, 0.8], ("a", "b")), 2))
     s = cat.summary()
     assert s["parts"]["b"] == {"iou": 0.0, "ap50": 0.0}
@@ -67,10 +67,14 @@ def test_instance_needs_iou_above_half_and_scores_rank_it():
     r = evaluate_shape(gt_sem, gt_ins, pred, 1)
     assert r.pred_tp.tolist() == [True, False, False]
     assert r.gt_count.tolist() == [2]
-    cat = CategoryMetrics(parts=("a",))
+    cat = CategoryMetrics(parts=("a",), protocol="pooled")
     cat.add(r)
     # ranked: F (0.9), T (0.6), F (0.5); one of two positives found at precision 1/2.
     assert cat.summary()["parts"]["a"]["ap50"] == pytest.approx(100 * 0.5 * 0.5)
+    # PartNet's 101 points: precision 1 at recall 0, 1/2 at recall 0.01..0.5, 0 above.
+    official = CategoryMetrics(parts=("a",))
+    official.add(r)
+    assert official.summary()["parts"]["a"]["ap50"] == pytest.approx(100 * (1 + 50 * 0.5) / 101)
 
 
 def test_instance_of_other_part_never_matches():
@@ -84,3 +88,38 @@ def test_overall_is_mean_over_categories():
     summaries = {"A": {"miou": 80.0, "map50": 40.0, "parts": {"x": {}}}, "B": {"miou": 20.0, "map50": 10.0, "parts": {"y": {}}}}
     assert overall(summaries) == {"miou": 50.0, "map50": 25.0}
     assert overall({}) == {"miou": 0.0, "map50": 0.0}
+
+
+def test_official_iou_is_the_mean_over_shapes_that_have_the_part():
+    # PartSLIP++ eval/semantic_eval.py and PartSTAD compute_iou: per shape, only where the ground
+    # truth has the part, then the mean over those shapes.
+    cat = CategoryMetrics(parts=("a", "b", "c"))
+    # shape 1: a is 1/2, b is 1/1; shape 2: a is 3/3, b is predicted on a shape without b.
+    cat.add(evaluate_shape(np.array([0, 0, 1]), np.array([0, 0, 1]), seg([0, -1, 1], [0, -1, 1], [0, 1], [1, 1]), 3))
+    cat.add(evaluate_shape(np.array([0, 0, 0, -1]), np.array([0, 0, 0, -1]), seg([0, 0, 0, 1], [0, 0, 0, 1], [0, 1], [1, 1]), 3))
+    s = cat.summary()
+    assert s["parts"]["a"]["iou"] == pytest.approx(75.0)  # mean of 50 and 100; pooled: 4/5
+    assert s["parts"]["b"]["iou"] == pytest.approx(100.0)  # shape 2 has no b: its false b costs nothing
+    assert "c" not in s["parts"]
+    assert s["miou"] == pytest.approx(87.5)
+    assert s["miou_pooled"] == pytest.approx((80.0 + 50.0) / 2)  # b pooled: 1 / (1 + 1)
+
+
+def test_official_leaves_out_a_part_no_ground_truth_has_even_when_predicted():
+    cat = CategoryMetrics(parts=("a", "b"))
+    cat.add(evaluate_shape(np.array([0, 0]), np.array([0, 0]), seg([0, 1], [0, 1], [0, 1], [0.9, 0.8], ("a", "b")), 2))
+    s = cat.summary()
+    assert set(s["parts"]) == {"a"}
+    assert s["parts"]["a"]["iou"] == pytest.approx(50.0)
+    assert s["miou"] == pytest.approx(50.0)
+    assert s["miou_pooled"] == pytest.approx(25.0)  # b scores 0 there
+
+
+def test_partnet_ap_101_points():
+    assert partnet_ap(np.array([0.5]), np.array([True]), 1) == pytest.approx(1.0)
+    assert partnet_ap(np.zeros(0), np.zeros(0, bool), 2) == 0.0  # a part with ground truth and no prediction
+    # T F T over 3 positives: precision 1 up to recall 1/3, 2/3 up to 2/3, nothing above.
+    ap = partnet_ap(np.array([0.9, 0.8, 0.7]), np.array([True, False, True]), 3)
+    assert ap == pytest.approx((34 * 1.0 + 33 * 2 / 3) / 101)
+    # a false positive ranked first: precision 1 only at recall 0 (the inserted point), then 1/2.
+    assert partnet_ap(np.array([0.9, 0.8]), np.array([False, True]), 1) == pytest.approx((1 + 100 * 0.5) / 101)
