@@ -82,6 +82,16 @@ MEMBERS = (1.0, 1.0, 1.0)
 TRANSFER = 0.3
 TRANSFER_SHAPES = 2
 
+# The transfer's share on a scan shrinks with AGREEMENT_POWER of its agreement with the descriptor
+# members there (the size-weighted share of superpoints where both pick the same class): a stored
+# shape that aligns badly (a bottle with a small cap against one with a tall lid) votes "no lid"
+# across the whole scan, and nothing but the members can tell. Dev split K=1, 3 seeds, 15
+# categories (pooled mIoU / mAP50; official in brackets): 0 (a fixed 0.3) 49.0/48.3 (51.8/48.7);
+# 4: 49.6/48.9 (52.2/49.2), Bottle 59.3 -> 62.2, Box 61.7 -> 64.8, StorageFurniture 23.9 -> 27.2,
+# Dishwasher 68.0 -> 65.2; 2: 49.4. Soft agreement (cosine) and weighting every member by its
+# agreement with the others measured 48.9-49.4.
+AGREEMENT_POWER = 4.0
+
 # An instance under this share of its part's smallest stored instance scores in proportion
 # (pipeline.instances.size_factor). Dev split seed 0 with the ensemble: mAP50 K=1 44.6 -> 49.0
 # (1.0: 47.6), K=4 56.3 -> 58.2, K=8 49.9 -> 49.5; mIoU unchanged (scores only rank instances).
@@ -109,7 +119,18 @@ def blend(t: dict[str, np.ndarray], probs: np.ndarray, xyz: np.ndarray, hull: np
         return probs
     votes = transfer(refs, xyz, hull, sp.labels, sp.count, probs.shape[1]).votes
     known = votes.sum(axis=1, keepdims=True) > 0
-    return np.where(known, (1 - TRANSFER) * probs + TRANSFER * votes, probs)
+    share = transfer_share(probs, votes, known[:, 0], np.bincount(sp.labels, minlength=sp.count))
+    return np.where(known, (1 - share) * probs + share * votes, probs)
+
+
+def transfer_share(probs: np.ndarray, votes: np.ndarray, known: np.ndarray, size: np.ndarray) -> float:
+    """The transfer's share of the vote on this scan: TRANSFER against the members' 1 - TRANSFER,
+    the transfer's weighed by its agreement with them to the power AGREEMENT_POWER (superpoints
+    weighted by size; those no stored point reaches agree)."""
+    same = (votes.argmax(axis=1) == probs.argmax(axis=1)) | ~known
+    agreement = float(size @ same) / max(float(size.sum()), 1e-12)
+    w = TRANSFER * agreement**AGREEMENT_POWER
+    return w / max((1 - TRANSFER) + w, 1e-12)
 
 
 def size_prior(prompt, part: np.ndarray, share: np.ndarray, parts) -> np.ndarray:

@@ -6,7 +6,7 @@ import numpy as np
 
 from pipeline.demo import generate
 from pipeline.detectors.prototype import PrototypeDetector, predict
-from pipeline.ensemble import fit_gbm, fit_knn, gbm_probs, knn_probs, size_prior
+from pipeline.ensemble import TRANSFER, fit_gbm, fit_knn, gbm_probs, knn_probs, size_prior, transfer_share
 from pipeline.features import moments
 from pipeline.superpoints import compute_superpoints
 from pipeline.transfer import box_normalized, from_tensors, shape_references, transfer, voters
@@ -43,6 +43,21 @@ def test_a_shape_transferred_onto_a_stretched_copy_keeps_its_labels():
     hit = (pred[sp.labels] == truth).mean()
     assert hit > 0.85, f"transfer gave {hit:.2f} of the points their own label back"
     assert m.count.sum() == chair.n
+
+
+def test_transfer_share_falls_when_the_transfer_disagrees_with_the_members():
+    probs = np.tile([[0.2, 0.8]], (10, 1))  # the members: part 1 everywhere
+    size = np.ones(10)
+    known = np.ones(10, bool)
+    agreeing = np.tile([[0.1, 0.9]], (10, 1))
+    assert transfer_share(probs, agreeing, known, size) == np.float64(TRANSFER)
+    half = agreeing.copy()
+    half[:5] = [0.9, 0.1]  # "other" on half the scan (by size)
+    assert transfer_share(probs, half, known, size) < 0.3 * TRANSFER
+    # superpoints no stored point reaches count as agreeing; size weighs the rest
+    assert transfer_share(probs, half, np.r_[np.zeros(5, bool), np.ones(5, bool)], size) == np.float64(TRANSFER)
+    big = np.r_[np.full(5, 0.01), np.ones(5)]
+    assert transfer_share(probs, half, known, big) > 0.9 * TRANSFER
 
 
 def test_knn_and_gbm_members_learn_separable_classes():

@@ -299,7 +299,11 @@ def smooth(probs: np.ndarray, m: Moments, beta: float) -> np.ndarray:
 # parts it measured about nothing (dev split seed 0: K=1 49.0 -> 48.7, K=4 on Box, Cart, Oven,
 # StorageFurniture, Table 53.3 -> 53.3) for ~0.1 s CPU per proposal. Absorbing fragments under
 # CONTACT_LEAST of the smallest stored instance undid every cut on predicted doors (0.5; 0.1 = 0).
-CONTACT_CUT = 0.04
+# Off (0: connected components) since the 3-seed dev split check: mAP50 (official / pooled) K=8
+# 49.4/48.1 -> 50.7/49.2 (Table 17.7 -> 21.0: it cut predicted legs and tops into pieces), K=1
+# with the transfer's agreement weight 49.2/48.9 -> 48.8/48.5 (Box, Dishwasher down, Faucet up:
+# 2-3 test shapes each); mIoU unchanged. 0.04 turns it back on.
+CONTACT_CUT = 0.0
 CONTACT_LEAST = 0.0
 
 
