@@ -23,6 +23,14 @@ region over MAX_SHARE of the scan is never taken for a part (a flush drawer's fi
 of a cabinet, the one larger stable region on offer). Points other instances hold only as proposed
 cost PROPOSED of what confirmed ones cost, so a click can grow over a wrong proposal.
 
+Why further clicks are bounded (measured on replayed `partslip simulate` labelings, Oven and
+StorageFurniture): a Ctrl-click's re-solve at a finer level grew a door from 2,774 to 7,062 points
+(ONLY_REMOVES); a Ctrl-click on a never-clicked proposal, having no positive seed, took the whole
+instance (ANCHOR); a further click on a knob's missed half added the 4,000-point panel its coarse
+atom shares (ADD_LIMIT, tried at finer levels); clicks on either side of a flush border took each
+other's regions back and forth (VORONOI: `nearer`); and a superpoint straddling a flush door and
+its frame kept its side against 18 Ctrl-clicks, each taking 1-25 points (SPLIT_FREE).
+
 Below superpoint level: the superpoints on both sides of the chosen cut form a band; a point-level
 cut inside it (its outer points tied to their side, seeds tied to theirs) moves the border inside
 superpoints, so a superpoint the cut runs through is split along the weakest surface.
@@ -64,6 +72,13 @@ PROB = 0.3  # a detector's per-point log-odds lower the size price by this share
 LAMBDAS = np.geomspace(1e-3, 3.0, 28)  # size prices swept, in affinity units per point
 METHOD = "cut"  # "cut" or "walk"
 STAY = 0.02  # point-level refinement: tie of each band point to its atom-level side, per unit degree
+ADD_KEEPS_REMOVED = True  # positive_region prices what the instance's Ctrl-clicks removed
+ANCHOR = True  # app.editing: a Ctrl-click on a never-clicked proposal keeps its point farthest from the click
+VORONOI = True  # a further click's own region reaches no point nearer to a seed of the other sign (nearer)
+ADD_AT_PRICE = True  # positive_region solves at the instance's own size price (None: its own sweep)
+ADD_LIMIT = 3.0  # app.editing: a further click adds at most this many times the points the instance holds (0: no limit)
+ONLY_REMOVES = True  # app.editing: a Ctrl-click's re-solve never adds points to the instance
+SPLIT_FREE = True  # points of an atom holding seeds of both signs are not tied to the atom-level side
 CG_STEPS = 60  # conjugate-gradient steps of the point-level walker (warm-started at the atom cut)
 RINGS = 6  # point-level refinement reaches this many kNN hops from the atom-level border
 CREASE = 0.05  # point edges below this affinity split a superpoint into atoms
@@ -291,11 +306,49 @@ def negative_region(graph: PointGraph, levels: list[Level], negative: np.ndarray
     return region(graph, levels, np.asarray(negative, np.int64), np.asarray(positive, np.int64), refine=False)[0]
 
 
-def positive_region(graph: PointGraph, levels: list[Level], positive: np.ndarray, negative: np.ndarray, other=None, logodds=None) -> np.ndarray:
+def positive_region(
+    graph: PointGraph, levels: list[Level], positive: np.ndarray, negative: np.ndarray, other=None, logodds=None, removed=None,
+    price: float | None = None, limit: int | None = None,
+) -> np.ndarray:
     """(N,) bool: what a further click adds to an instance: the region its seed would select on
     its own (the instance's negative seeds kept out), so a click on a missed piece adds that
-    piece rather than re-solving the whole instance at a lower size price."""
-    return region(graph, levels, np.asarray(positive, np.int64), np.asarray(negative, np.int64), other=other, logodds=logodds, refine=False)[0]
+    piece rather than re-solving the whole instance at a lower size price. `removed` (N,) bool:
+    what the instance's Ctrl-clicks took away, priced as in the re-solve (REMOVED), so a click
+    on a missed knob does not bring back the door panel a Ctrl-click removed."""
+    removed = removed if ADD_KEEPS_REMOVED else None
+    price = price if ADD_AT_PRICE else None
+    solve = lambda p, lv: region(  # noqa: E731
+        graph, lv, np.asarray(positive, np.int64), np.asarray(negative, np.int64), other=other, logodds=logodds, price=p,
+        removed=removed, refine=False,
+    )[0]
+    got = solve(price, levels)
+    if limit is None or price is None or got.sum() <= limit:
+        return got
+    for start in range(len(levels)):  # coarse to fine: a coarse atom may hold the piece and what lies beyond it
+        for p in np.r_[price, LAMBDAS[LAMBDAS > price]]:  # dearer points until the piece fits (nested: it only shrinks)
+            got = solve(p, levels[start:])
+            if got.sum() <= limit:
+                return got
+    return got
+
+
+def nearer(xyz: np.ndarray, point: int, others: np.ndarray) -> np.ndarray:
+    """(N,) bool: points nearer to `point` than to every one of `others` (all when none, or
+    VORONOI off). Where no crease separates two parts, what a further click claims stops halfway
+    to the clicks of the other sign, so clicks on either side of a flush border converge on it
+    instead of taking each other's regions back and forth."""
+    others = np.asarray(others, np.int64)
+    if not VORONOI or not len(others):
+        return np.ones(len(xyz), bool)
+    x = xyz.astype(np.float64)
+    own = np.linalg.norm(x - x[point], axis=1)
+    nearest = cKDTree(x[others]).query(x)[0]
+    return own < nearest
+
+
+def farthest_point(xyz: np.ndarray, idx: np.ndarray, point: int) -> int:
+    """The point of `idx` farthest from `point`."""
+    return int(idx[np.argmax(np.linalg.norm(xyz[idx].astype(np.float64) - xyz[point], axis=1))])
 
 
 def _unaries(lv: Level, lab, s, base, other, logodds, removed=None) -> tuple[np.ndarray, np.ndarray]:
@@ -422,8 +475,12 @@ def refine_points(graph: PointGraph, lv: Level, inside: np.ndarray, mask: np.nda
     out_row, out_val, out_in = row[~inner], val[~inner], mask[col[~inner]]
     to_in = np.bincount(out_row[out_in], out_val[out_in], m).astype(np.float64)  # pull of the neighbours outside the domain
     to_out = np.bincount(out_row[~out_in], out_val[~out_in], m).astype(np.float64)
-    to_in += STAY * graph.degree[idx] * here  # a weak tie to the atom-level side: a domain that
-    to_out += STAY * graph.degree[idx] * (1 - here)  # covers everything still has both sides
+    stay = STAY * graph.degree[idx]
+    if SPLIT_FREE and conflict.any():  # an atom holding seeds of both signs has no side of its own:
+        split = conflict[idx]  # its points go where the seeds pull them (a flush door on its frame)
+        stay[split], here[split] = 0.0, 0.5
+    to_in += stay * here  # a weak tie to the atom-level side: a domain that
+    to_out += stay * (1 - here)  # covers everything still has both sides
     value = np.full(m, np.nan)
     value[local[positive][local[positive] >= 0]] = 1.0
     value[local[negative][local[negative] >= 0]] = 0.0
