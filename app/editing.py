@@ -217,11 +217,11 @@ class EditSession:
                 keep = np.array([region_mod.farthest_point(self.scan.xyz, np.flatnonzero(held), point)])
             if negative:
                 taken = negative_region(graph, levels, np.array([point]), keep)
-                removed[taken & region_mod.nearer(self.scan.xyz, point, keep)] = 1.0
+                removed[region_mod.nearer(self.scan.xyz, point, keep, taken)] = 1.0
             elif add:
                 limit = int(region_mod.ADD_LIMIT * held.sum()) if region_mod.ADD_LIMIT else None
                 got = positive_region(graph, levels, np.array([point]), np.array(neg, np.int64), other, logodds, removed > 0, old.price, limit)
-                removed[got & region_mod.nearer(self.scan.xyz, point, np.array(neg, np.int64))] = -1.0
+                removed[region_mod.nearer(self.scan.xyz, point, np.array(neg, np.int64), got)] = -1.0
             args = (keep, np.array(neg, np.int64), base, other, logodds, old.price, removed, not negative and not add)
             mask, price = region_of(graph, levels, *args)
             if negative and region_mod.ONLY_REMOVES:

@@ -324,26 +324,39 @@ def positive_region(
     got = solve(price, levels)
     if limit is None or price is None or got.sum() <= limit:
         return got
+    prices = np.r_[price, LAMBDAS[LAMBDAS > price]]
     for start in range(len(levels)):  # coarse to fine: a coarse atom may hold the piece and what lies beyond it
-        for p in np.r_[price, LAMBDAS[LAMBDAS > price]]:  # dearer points until the piece fits (nested: it only shrinks)
-            got = solve(p, levels[start:])
-            if got.sum() <= limit:
-                return got
+        top = solve(prices[-1], levels[start:])
+        if top.sum() > limit:
+            got = top
+            continue
+        lo, hi, got = 0, len(prices) - 1, top  # the cheapest price whose piece fits: regions are nested, so bisect
+        while lo < hi:
+            mid = (lo + hi) // 2
+            here = solve(prices[mid], levels[start:])
+            if here.sum() <= limit:
+                hi, got = mid, here
+            else:
+                lo = mid + 1
+        return got
     return got
 
 
-def nearer(xyz: np.ndarray, point: int, others: np.ndarray) -> np.ndarray:
-    """(N,) bool: points nearer to `point` than to every one of `others` (all when none, or
-    VORONOI off). Where no crease separates two parts, what a further click claims stops halfway
-    to the clicks of the other sign, so clicks on either side of a flush border converge on it
-    instead of taking each other's regions back and forth."""
+def nearer(xyz: np.ndarray, point: int, others: np.ndarray, among: np.ndarray) -> np.ndarray:
+    """(N,) bool: the points of `among` (N,) bool nearer to `point` than to every one of `others`
+    (all of them when there are none, or VORONOI is off). Where no crease separates two parts,
+    what a further click claims stops halfway to the clicks of the other sign, so clicks on either
+    side of a flush border converge on it instead of taking each other's regions back and forth."""
     others = np.asarray(others, np.int64)
     if not VORONOI or not len(others):
-        return np.ones(len(xyz), bool)
-    x = xyz.astype(np.float64)
-    own = np.linalg.norm(x - x[point], axis=1)
-    nearest = cKDTree(x[others]).query(x)[0]
-    return own < nearest
+        return among
+    idx = np.flatnonzero(among)
+    x = xyz[idx].astype(np.float64)
+    own = np.linalg.norm(x - xyz[point], axis=1)
+    nearest = cKDTree(xyz[others].astype(np.float64)).query(x)[0]
+    out = np.zeros(len(xyz), bool)
+    out[idx[own < nearest]] = True
+    return out
 
 
 def farthest_point(xyz: np.ndarray, idx: np.ndarray, point: int) -> int:
