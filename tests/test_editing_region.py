@@ -121,3 +121,41 @@ def test_a_further_click_adds_the_region_under_it(boxes):
     assert iou(s.ins == inst, np.ones(scan.n, bool)) > 0.97 and len(s.seeds[inst].added) > 0  # both boxes, one undo step
     s.undo()
     assert iou(s.ins == inst, box == 1) > 0.97
+
+
+def test_a_ctrl_click_on_a_never_clicked_proposal_keeps_the_rest_of_it(boxes, monkeypatch):
+    from pipeline import region
+
+    scan, box, patch, sp = boxes
+    both = np.zeros(scan.n, np.int32)  # a proposal that merged the two boxes into one "base", never clicked
+    seg = Segmentation(both + 1, both, np.array([1], np.int32), np.ones(1, np.float32), ("top", "base"))
+    s = EditSession(scan, sp, parts=("top", "base"))
+    s.set_segmentation(seg)
+    s.region_click(int(seed_of(scan, front(box, patch, 1))[0]), part=1, instance=0, negative=True)
+    assert iou(s.ins == 0, box == 0) > 0.97  # box B went, box A stayed
+    assert s.seeds[0].positive == () and len(s.seeds[0].negative) == 1  # the kept far end is no click of the user's
+    seen = {}
+
+    def spy(graph, levels, negative, keep):
+        seen["keep"] = keep
+        return region.negative_region(graph, levels, negative, keep)
+
+    monkeypatch.setattr("app.editing.negative_region", spy)
+    s.undo()
+    s.region_click(int(seed_of(scan, front(box, patch, 1))[0]), part=1, instance=0, negative=True)
+    far = int(seen["keep"][0])  # the proposal's point farthest from the Ctrl-click: in box A
+    assert box[far] == 0 and len(seen["keep"]) == 1
+
+
+def test_a_ctrl_click_never_grows_the_instance(boxes, monkeypatch):
+    import app.editing
+
+    scan, box, patch, sp = boxes
+    s = EditSession(scan, sp, parts=("top", "base"))
+    inst = s.region_click(int(seed_of(scan, front(box, patch, 1))[0]), part=0)
+    before = s.ins == inst
+    real = app.editing.region_of
+    # a re-solve that (at a finer level, say) takes more than the instance held
+    monkeypatch.setattr(app.editing, "region_of", lambda *a, **k: (np.ones(scan.n, bool), real(*a, **k)[1]))
+    s.region_click(int(seed_of(scan, (box == 1) & (patch % 100 // 4 == 4))[0]), part=0, instance=inst, negative=True)
+    assert not ((s.ins == inst) & ~before).any()

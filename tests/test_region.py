@@ -138,3 +138,41 @@ def test_a_region_over_max_share_of_the_scan_is_not_taken_for_a_part(scene, monk
     monkeypatch.setattr(rg, "MAX_SHARE", 0.9 * (box == 0).mean())  # box A is now "most of the object"
     got = rg.region(graph, levels, seed)[0]
     assert got[seed].all() and got.mean() <= rg.MAX_SHARE
+
+
+def test_a_flat_superpoint_holding_seeds_of_both_signs_is_split_where_the_seeds_pull(monkeypatch):
+    """A flush door on its frame: one flat superpoint, no crease. A click at one end and a
+    Ctrl-click at the other split it between them, not a speck around the Ctrl-click."""
+    pts, nrm = _face([0, 0, 0], [1, 0, 0], [0, 1, 0], 60, 20, [0, 0, 1])
+    scan = make_scan(pts, np.full((len(pts), 3), 128, np.uint8), normal=nrm)
+    graph = rg.point_graph(scan)
+    one = Superpoints(np.zeros(scan.n, np.int32), np.zeros((0, 2), np.int32))
+    levels = [rg.level(graph, one)]
+    x = scan.xyz[:, 0]
+    pos, neg = seed_of(scan, x < 0.3), seed_of(scan, x > x.max() - 0.3)
+    got = rg.region(graph, levels, pos, neg)[0]
+    assert got[pos].all() and not got[neg].any()
+    assert 0.3 < got.mean() < 0.7, got.mean()
+    monkeypatch.setattr(rg, "SPLIT_FREE", False)  # tied to the atom's side, the Ctrl-click took a speck
+    assert rg.region(graph, levels, pos, neg)[0].mean() > 0.8
+
+
+def test_nearer_keeps_the_points_of_a_region_nearer_the_click_than_the_other_seeds():
+    xyz = np.stack([np.arange(10.0), np.zeros(10), np.zeros(10)], axis=1)
+    among = np.ones(10, bool)
+    among[9] = False
+    got = rg.nearer(xyz, 8, np.array([0]), among)
+    assert got.tolist() == [False] * 5 + [True] * 4 + [False]  # beyond halfway to point 0, and not outside `among`
+    assert (rg.nearer(xyz, 8, np.zeros(0, np.int64), among) == among).all()
+
+
+def test_a_further_click_adds_no_more_than_its_limit(scene):
+    scan, box, patch, graph = scene
+    levels = [rg.level(graph, superpoints_of(scan, patch))]
+    seed = seed_of(scan, (box == 0) & (patch % 100 // 4 == 5))
+    price = rg.region(graph, levels, seed_of(scan, (box == 1) & (patch % 100 // 4 == 5)))[1]
+    whole = rg.positive_region(graph, levels, seed, np.zeros(0, np.int64), price=price)
+    assert iou(whole, box == 0) > 0.97  # no limit: box A
+    limit = int(0.3 * (box == 0).sum())
+    got = rg.positive_region(graph, levels, seed, np.zeros(0, np.int64), price=price, limit=limit)
+    assert got[seed].all() and 0 < got.sum() <= limit
