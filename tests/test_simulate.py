@@ -27,7 +27,7 @@ def test_match_instances_is_one_to_one_by_overlap():
 @pytest.fixture(scope="module")
 def kettle():
     scan = generate("Kettle", seed=1, points=3000)
-    return scan, compute_superpoints(scan)
+    return scan, compute_superpoints(scan, dense_points=0)  # cut as a dense scan: coarse enough that the slider is needed
 
 
 def test_a_perfect_proposal_needs_no_clicks(kettle):
