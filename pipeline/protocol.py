@@ -64,6 +64,20 @@ def load_dev_split(path: Path = DEV_SPLIT) -> dict[str, dict[str, list[str]]]:
         raise ScanError(f"{path}: unreadable dev split ({exc}); restore it from git") from None
 
 
+def val_split(dev: dict[str, dict[str, list[str]]]) -> dict[str, dict[str, list[str]]]:
+    """A validation split made of the dev split's training pools only, for choosing settings
+    without touching the dev test ids: per category with 3+ pool shapes, the last third of the
+    pool (at least 1) is tested on and the rest is the few-shot pool."""
+    out = {}
+    for cat, ids in sorted(dev.items()):
+        pool = list(ids["train"])
+        if len(pool) < 3:
+            continue
+        n = max(1, len(pool) // 3)
+        out[cat] = {"train": pool[:-n], "test": pool[-n:]}
+    return out
+
+
 def pools(train_dir: Path, test_dir: Path, split: dict | None = None) -> tuple[dict[str, list[Path]], dict[str, list[Path]]]:
     """(training pool, test shapes) per category: a split's ids, else every shape of each folder."""
     train_files, test_files = scan_files(train_dir), scan_files(test_dir)

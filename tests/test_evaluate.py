@@ -203,3 +203,20 @@ def test_cli_protocol_takes_several_shots_and_seeds(tmp_path, monkeypatch):
     assert set(json.loads(out.read_text())["shots"]) == {"1", "2"}
     with pytest.raises(ScanError, match="--train DIR"):
         eval_command.run(parser.parse_args(["--data", str(test_dir), "--detector", "oracle", "--shots", "1", "2"]))
+
+
+def test_val_split_uses_only_the_dev_training_pools():
+    """`--split val` (for choosing settings) never names a dev test shape, and its two sides are
+    disjoint: the last third of each training pool is tested on, the rest is drawn from."""
+    from pipeline.protocol import load_dev_split, val_split
+
+    dev = load_dev_split()
+    val = val_split(dev)
+    assert val and set(val) <= set(dev)
+    for cat, ids in val.items():
+        pool = dev[cat]["train"]
+        assert set(ids["train"]) | set(ids["test"]) == set(pool) and not set(ids["train"]) & set(ids["test"])
+        assert not (set(ids["train"]) | set(ids["test"])) & set(dev[cat]["test"])
+        assert len(ids["test"]) == max(1, len(pool) // 3)
+    assert all(len(dev[c]["train"]) < 3 for c in set(dev) - set(val))  # too small to split again
+    assert val_split({"A": {"train": ["a", "b", "c", "d", "e", "f"], "test": ["t"]}}) == {"A": {"train": ["a", "b", "c", "d"], "test": ["e", "f"]}}

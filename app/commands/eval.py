@@ -26,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the per-category shuffle behind --shots")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, metavar="S", help="the protocol: average every K over these draws")
     parser.add_argument("--train", default=None, metavar="DIR", help="the protocol: draw the few-shot shapes from DIR, test on every shape of --data")
-    parser.add_argument("--split", choices=("dev",), default=None, help="the protocol on the fixed dev split (pipeline/data/dev_split.json) of --data")
+    parser.add_argument("--split", choices=("dev", "val"), default=None, help="the protocol on the fixed dev split (pipeline/data/dev_split.json) of --data; val: its training pools only, split again, for choosing settings without the dev test shapes")
     parser.add_argument("--limit", type=_positive, default=None, metavar="N", help="evaluate at most N shapes per category (quick runs)")
     parser.add_argument("--json", default=None, metavar="FILE", help="also write the scores as JSON")
 
@@ -91,14 +91,14 @@ def _protocol(args: argparse.Namespace, detector, options) -> int:
 
     from pipeline.atomic import atomic_write_bytes
     from pipeline.errors import ScanError
-    from pipeline.protocol import format_grid, load_dev_split, pools, run_protocol
+    from pipeline.protocol import format_grid, load_dev_split, pools, run_protocol, val_split
 
     if 0 in args.shots:
         raise ScanError("--shots 0 has nothing to draw for the protocol; give K >= 1 (or drop --train/--split/--seeds)")
     if not args.train and not args.split:
         raise ScanError("the protocol needs --train DIR (shapes to draw from) or --split dev; without them --shots takes one K")
     data = Path(args.data)
-    train, test = pools(Path(args.train) if args.train else data, data, load_dev_split() if args.split else None)
+    train, test = pools(Path(args.train) if args.train else data, data, (val_split(load_dev_split()) if args.split == "val" else load_dev_split()) if args.split else None)
     import sys
 
     from tqdm import tqdm
