@@ -79,7 +79,7 @@ def kept_superpoints(store: Store, shape_id: int, scan: Scan) -> Scan:
         sp = compute_superpoints(scan)
         store.save_superpoints(shape_id, sp)
         scan = replace(scan, superpoints=sp)
-    if getattr(scan, "variants", None) is None and hasattr(scan, "variants"):
+    if scan.variants is None:  # StoredScan carries both fields
         from pipeline.detectors.prototype import variant_arrays
 
         arrays = variant_arrays(scan)
