@@ -274,9 +274,9 @@ class Controller(ToolActions, ReviewActions, OrientActions):
 
     # ------------------------------------------------------------ actions: propose, store, export, review
     def propose(self, view: ClientView, progress: Callable[[float, str], None] = lambda f, s: None):
-        """Run detection + lifting with the project's detector and the category's newest prompt."""
-        from pipeline.region import prototype_probabilities
-        from pipeline.scene import propose
+        """Run detection + lifting with the project's detector and the category's newest prompt
+        (only the sure instances: pipeline.confidence, the code `partslip simulate` starts from)."""
+        from pipeline.confidence import presented
 
         session, category = view.session, view.category
         if session is None:
@@ -290,9 +290,9 @@ class Controller(ToolActions, ReviewActions, OrientActions):
         newest = self._store().newest_prompt(category, self.detector_spec) if category else None
         version, prompt = newest if newest else (None, None)
         progress(0.55, f"detecting and lifting (prompt {'v' + str(version) if version is not None else 'none'})")
-        detections, segmentation = propose(scene, session.parts, detector, prompt)
+        detections, segmentation, probabilities = presented(scene, session.parts, detector, prompt)
         session.set_segmentation(segmentation)
-        session.set_probabilities(prototype_probabilities(prompt, scene.scan, scene.superpoints, session.parts))
+        session.set_probabilities(probabilities)
         view.active_instance = None
         progress(1.0, f"{segmentation.instances} instances from {detections.m} boxes")
         return detections, segmentation, version

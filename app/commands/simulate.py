@@ -232,8 +232,9 @@ def simulate(
     from dataclasses import replace
 
     from app.editing import EditSession, global_instances
+    from pipeline.confidence import presented
     from pipeline.errors import DetectorError
-    from pipeline.scene import prepare, propose
+    from pipeline.scene import prepare
     from pipeline.worker import run_job
 
     parts = scans[0].parts
@@ -251,7 +252,7 @@ def simulate(
             newest = store.newest_prompt(category, spec)
             session = EditSession(scan, scene.superpoints, parts=parts)
             try:
-                _, seg = propose(scene, parts, detector, newest[1] if newest else None)
+                _, seg, _ = presented(scene, parts, detector, newest[1] if newest else None)
                 session.set_segmentation(seg)
             except DetectorError as exc:  # e.g. the prototype detector before the first push
                 log(f"{shape_id}: no proposal ({exc}); labeling from scratch")

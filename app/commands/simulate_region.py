@@ -16,14 +16,15 @@ def simulate_regions(
 ) -> list[dict]:
     """`simulate` with the region-click annotator (app.annotator, AGILE3D's click protocol):
     the same rows, plus per-instance clicks, NoC@80/85/90 and IoU after one click, with the
-    store's proposal and from nothing. Each shape's session gets the region levels and, where
-    the prompt is a prototype's, its per-point part probabilities (what the app gives it)."""
+    store's proposal and from nothing. Each shape's session gets the region levels and what
+    the app's Propose gives it (pipeline.confidence.presented: the sure instances)."""
     from app.annotator import annotate_regions
     from app.commands.simulate import open_labeling, part_miou
     from app.editing import EditSession, global_instances
     from pipeline.errors import DetectorError
-    from pipeline.region import compute_levels, prototype_probabilities
-    from pipeline.scene import prepare, propose
+    from pipeline.confidence import presented
+    from pipeline.region import compute_levels
+    from pipeline.scene import prepare
     from pipeline.superpoints import knn_edges
     from pipeline.worker import run_job
 
@@ -51,9 +52,9 @@ def simulate_regions(
             newest = store.newest_prompt(category, spec)
             session = fresh()
             try:
-                _, seg = propose(scene, parts, detector, newest[1] if newest else None)
+                _, seg, probabilities = presented(scene, parts, detector, newest[1] if newest else None)
                 session.set_segmentation(seg)
-                session.set_probabilities(prototype_probabilities(newest[1] if newest else None, scan, scene.superpoints, parts))
+                session.set_probabilities(probabilities)
             except DetectorError as exc:  # e.g. the prototype detector before the first push
                 log(f"{shape_id}: no proposal ({exc}); labeling from scratch")
             start = part_miou(session.sem, gt_sem, len(parts))
