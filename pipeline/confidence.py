@@ -14,9 +14,11 @@ mean of the five; from nothing on the same labelings: 5.85):
 - proposed instances the detector scores under SURE are mostly wrong (Oven: 88-91% of those
   scoring 0.6-0.8 match no part with IoU 0.5) and cost a Remove click or a fresh start each;
   dropping them: 5.74 -> 5.60 (thresholds 0.6 / 0.7 / 0.8: 5.67 / 5.60 / 5.69);
-- a prompt tuned on one shape proposed worse than nothing in four of the five categories
-  (all five: 201 clicks for 44 instances against 195 from nothing; Table alone the other way),
-  so Propose waits for FIRST_STORED shapes. The margin is thin: FIRST_STORED = 1 turns it off.
+- a prompt tuned on one shape proposed a little worse than nothing in four of the five
+  categories (all five: 201 clicks for 44 instances against 195 from nothing; Table alone the
+  other way). A 3% margin on 44 instances is within noise, and a user who pushed one shape
+  expects a proposal from it (issue 11's 1-shot target), so FIRST_STORED is 1 (no gate); 2
+  makes Propose wait for a second stored shape.
 
 Only the prototype's scores are calibrated here, so other detectors' proposals pass unchanged.
 """
@@ -36,7 +38,7 @@ if TYPE_CHECKING:
     from pipeline.scene import Scene
 
 SURE = 0.7  # prototype instance_score under which a proposed instance is left unlabeled
-FIRST_STORED = 2  # stored shapes a prototype prompt needs before its proposal beats none
+FIRST_STORED = 1  # stored shapes a prototype prompt needs before Propose shows anything (2: measured a 3% margin only)
 CLICK_PROBABILITIES = False  # give region clicks the detector's per-point part probabilities
 
 

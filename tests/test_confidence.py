@@ -31,8 +31,8 @@ def _prompt(shapes: int) -> Prompt:
     return Prompt(tensors={}, meta={"shapes": [f"shape{k}" for k in range(shapes)]})
 
 
-def test_a_prototype_prompt_of_one_shape_proposes_nothing_in_one_line():
-    assert confidence.FIRST_STORED == 2
+def test_a_prototype_prompt_under_first_stored_shapes_proposes_nothing_in_one_line(monkeypatch):
+    monkeypatch.setattr(confidence, "FIRST_STORED", 2)
     with pytest.raises(DetectorError, match="holds 1 labeled shape.*label this one too"):
         confidence.presented(None, ["door"], PrototypeDetector(), _prompt(1))
 
@@ -51,8 +51,8 @@ def test_other_detectors_scores_are_not_judged_on_the_prototypes_scale(monkeypat
 
 
 def test_simulate_starts_from_what_propose_presents(tmp_path, monkeypatch):
-    """The simulator's labelings start from `presented`: none from a one-shape store, the sure
-    instances (scored at least SURE) after that."""
+    """The simulator's labelings start from `presented`: the sure instances (scored at least
+    SURE) of every proposal, from the first stored shape on."""
     import json
 
     from test_simulate import _demo_args
@@ -67,5 +67,4 @@ def test_simulate_starts_from_what_propose_presents(tmp_path, monkeypatch):
     assert simulate.run(args) == 0
     rows = json.loads(out.read_text())["shapes"]
     assert [r["stored"] for r in rows] == [0, 1, 2]
-    assert rows[1]["start_miou"] == 0 and rows[1]["clicks"] == rows[1]["scratch_clicks"]  # nothing proposed
-    assert len(seen) == 1 and (seen[0].instance_score >= confidence.SURE).all()  # the third shape's proposal
+    assert len(seen) == 2 and all((s.instance_score >= confidence.SURE).all() for s in seen)  # shapes 2 and 3
