@@ -212,6 +212,7 @@ class EditSession:
             removed = np.zeros(self.scan.n)  # +1: a Ctrl-click's region, kept out; -1: a click's, kept in
             removed[old.removed], removed[old.added] = 1.0, -1.0
             add = region_mod.ADD and not negative and old.price is not None
+            ball = None
             keep = np.array(pos, np.int64)  # what a Ctrl-click's region must leave in
             if negative and not len(keep) and region_mod.ANCHOR:  # a proposal never clicked: its far end stays
                 keep = np.array([region_mod.farthest_point(self.scan.xyz, np.flatnonzero(held), point)])
@@ -220,12 +221,21 @@ class EditSession:
                 removed[region_mod.nearer(self.scan.xyz, point, keep, taken)] = 1.0
             elif add:
                 limit = int(region_mod.ADD_LIMIT * held.sum()) if region_mod.ADD_LIMIT else None
-                got = positive_region(graph, levels, np.array([point]), np.array(neg, np.int64), other, logodds, removed > 0, old.price, limit)
+                got = positive_region(
+                    graph, levels, np.array([point]), np.array(neg, np.int64), other, logodds, removed > 0, old.price, limit,
+                )
+                if limit is not None and got.sum() > limit:  # even the click's finest atom is too big: what lies near it
+                    ball = region_mod.near_click(self.scan.xyz, int(point), held)
+                    got &= ball
                 removed[region_mod.nearer(self.scan.xyz, point, np.array(neg, np.int64), got)] = -1.0
             args = (keep, np.array(neg, np.int64), base, other, logodds, old.price, removed, not negative and not add)
             mask, price = region_of(graph, levels, *args)
             if negative and region_mod.ONLY_REMOVES:
                 mask &= held  # a Ctrl-click only takes away: its re-solve never grows the instance
+            if ball is not None:
+                mask = held | (mask & ball)
+            if not negative and region_mod.ONLY_ADDS:
+                mask |= held  # a click only adds: it says nothing against what the instance holds
             idx = np.flatnonzero(mask | held)
             sem_new = np.where(mask[idx], part, -1).astype(np.int32)
             ins_new = np.where(mask[idx], instance, -1).astype(np.int32)

@@ -30,6 +30,11 @@ instance (ANCHOR); a further click on a knob's missed half added the 4,000-point
 atom shares (ADD_LIMIT, tried at finer levels); clicks on either side of a flush border took each
 other's regions back and forth (VORONOI: `nearer`); and a superpoint straddling a flush door and
 its frame kept its side against 18 Ctrl-clicks, each taking 1-25 points (SPLIT_FREE).
+A click never takes points away either (ONLY_ADDS): the first click on a proposal (IoU 0.71)
+swept to a 848-point region and dropped its 7,068 right points. And where even the click's finest
+atom is over ADD_LIMIT (a thin table leg inside a superpoint of the floor or top), it adds only
+what lies within NEAR_CLICK times the click's distance to the instance (`near_click`), since a
+click goes to the middle of what it means: such clicks added 3,000-5,000 wrong points at a time.
 
 Below superpoint level: the superpoints on both sides of the chosen cut form a band; a point-level
 cut inside it (its outer points tied to their side, seeds tied to theirs) moves the border inside
@@ -78,6 +83,8 @@ VORONOI = True  # a further click's own region reaches no point nearer to a seed
 ADD_AT_PRICE = True  # positive_region solves at the instance's own size price (None: its own sweep)
 ADD_LIMIT = 3.0  # app.editing: a further click adds at most this many times the points the instance holds (0: no limit)
 ONLY_REMOVES = True  # app.editing: a Ctrl-click's re-solve never adds points to the instance
+NEAR_CLICK = 1.5  # app.editing: where a further click's piece is over ADD_LIMIT even at the finest level, it adds what lies this near (near_click)
+ONLY_ADDS = True  # app.editing: a positive click's re-solve never takes points away from the instance
 SPLIT_FREE = True  # points of an atom holding seeds of both signs are not tied to the atom-level side
 CG_STEPS = 60  # conjugate-gradient steps of the point-level walker (warm-started at the atom cut)
 RINGS = 6  # point-level refinement reaches this many kNN hops from the atom-level border
@@ -357,6 +364,16 @@ def nearer(xyz: np.ndarray, point: int, others: np.ndarray, among: np.ndarray) -
     out = np.zeros(len(xyz), bool)
     out[idx[own < nearest]] = True
     return out
+
+
+def near_click(xyz: np.ndarray, point: int, held: np.ndarray, scale: float | None = None) -> np.ndarray:
+    """(N,) bool: the points within `scale` (NEAR_CLICK) times the click's distance to the instance
+    `held` (N,) bool. A click goes to the middle of what it means, so a missed piece adjoining the
+    instance reaches about that far; used where the click's finest atom is too big to add whole."""
+    scale = NEAR_CLICK if scale is None else scale
+    x = xyz.astype(np.float64)
+    d = float(np.sqrt(((x[held] - x[point]) ** 2).sum(axis=1).min())) if held.any() else np.inf
+    return ((x - x[point]) ** 2).sum(axis=1) <= (scale * d) ** 2
 
 
 def farthest_point(xyz: np.ndarray, idx: np.ndarray, point: int) -> int:

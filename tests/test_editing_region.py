@@ -159,3 +159,48 @@ def test_a_ctrl_click_never_grows_the_instance(boxes, monkeypatch):
     monkeypatch.setattr(app.editing, "region_of", lambda *a, **k: (np.ones(scan.n, bool), real(*a, **k)[1]))
     s.region_click(int(seed_of(scan, (box == 1) & (patch % 100 // 4 == 4))[0]), part=0, instance=inst, negative=True)
     assert not ((s.ins == inst) & ~before).any()
+
+
+def test_a_click_never_shrinks_the_instance(boxes, monkeypatch):
+    import app.editing
+
+    scan, box, patch, sp = boxes
+    both = np.zeros(scan.n, np.int32)  # a proposal of both boxes as one "base"
+    s = EditSession(scan, sp, parts=("top", "base"))
+    s.set_segmentation(Segmentation(both + 1, both, np.array([1], np.int32), np.ones(1, np.float32), ("top", "base")))
+    real = app.editing.region_of
+    # a re-solve that keeps only the seed's own box (as a first click's sweep on a proposal did)
+    monkeypatch.setattr(app.editing, "region_of", lambda *a, **k: (box == 1, real(*a, **k)[1]))
+    s.region_click(int(seed_of(scan, front(box, patch, 1))[0]), part=1, instance=0)
+    assert (s.ins == 0).all()  # a click says nothing against what the instance held
+
+
+def plane(n: int = 60):
+    """A flat n x n grid with no crease anywhere: two superpoints, a corner and the rest."""
+    from pipeline.scan import make_scan
+    from pipeline.superpoints import Superpoints, adjacency, knn_edges
+
+    g = np.stack(np.meshgrid(np.arange(n), np.arange(n), indexing="ij"), -1).reshape(-1, 2) / n
+    xyz = np.c_[g, np.zeros(len(g))].astype(np.float32)
+    normal = np.tile(np.array([0, 0, 1], np.float32), (len(g), 1))
+    scan = make_scan(xyz, np.full((len(g), 3), 128, np.uint8), normal=normal)
+    corner = (xyz[:, 0] < 0.2) & (xyz[:, 1] < 0.2)
+    labels = corner.astype(np.int32)
+    return scan, Superpoints(labels, adjacency(labels, knn_edges(scan.xyz, 10))), corner, g
+
+
+def test_a_further_click_on_a_too_big_atom_adds_only_what_lies_near_it():
+    from pipeline import region
+
+    scan, sp, corner, grid = plane()
+    x = scan.xyz  # the grid, centred and scaled by make_scan
+    s = EditSession(scan, sp, parts=("panel",))
+    inst = s.region_click(int(seed_of(scan, corner)[0]), part=0)
+    held = s.ins == inst
+    assert iou(held, corner) > 0.9
+    click = int(np.argmin(np.linalg.norm(grid - [0.4, 0.1], axis=1)))  # on the rest: one atom, over 3x the corner
+    d = np.linalg.norm(x[held] - x[click], axis=1).min()
+    s.region_click(click, part=0, instance=inst)
+    new = (s.ins == inst) & ~held
+    assert new[click] and new.sum() < 0.5 * scan.n  # not the whole rest of the plane
+    assert np.linalg.norm(x[new] - x[click], axis=1).max() <= region.NEAR_CLICK * d + 1e-6
