@@ -61,6 +61,13 @@ KNN_WORKERS = 2
 # are cut exactly as before.
 DENSE_POINTS = 50_000
 SPARSE_MIN_SIZE = 2
+# ... and below DENSE_POINTS the kNN graph has SPARSE_K neighbours instead of k (h11n, with this
+# session's detector): at 10k points 10 neighbours reach across a handle's standoff, so handles
+# share superpoints with their doors. Oracle handle IoU (official, per shape) on the dev split's
+# StorageFurniture test shapes at 10k: k=10 29.7, 6 53.9, 5 56.8, 4 65.3 (70.4 at 50k). The
+# detector (K=8 seed 0, dev split, 10k copies; 58.2 canonical): k=10 50.4, 6 53.3, 4 54.2, 3 50.4
+# mIoU; handle IoU 25 -> 52 at k=4. The 10k training variants are cut the same way.
+SPARSE_K = 4
 
 
 def sparse_min_size(n: int, min_size: int, dense_points: int = DENSE_POINTS, least: int = SPARSE_MIN_SIZE) -> int:
@@ -124,6 +131,7 @@ def compute_superpoints(
     max_points: int = CUT_POINTS,
     dense_points: int = DENSE_POINTS,
     sparse_least: int = SPARSE_MIN_SIZE,
+    sparse_k: int = SPARSE_K,
     progress: Callable[[float, str], None] | None = None,
     cut_with: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> Superpoints:
@@ -132,7 +140,8 @@ def compute_superpoints(
     Scans of more than `max_points` points are cut on a voxel subsample of about that many points
     and every point then joins the best-fitting superpoint among its nearest sampled points
     (`assign_to_samples`), so the cost grows linearly with the scan instead of as N^1.5.
-    Scans of fewer than `dense_points` points merge smaller pieces (`sparse_min_size`).
+    Scans of fewer than `dense_points` points merge smaller pieces (`sparse_min_size`) and cut on
+    at most `sparse_k` neighbours (SPARSE_K).
     `progress(fraction, text)` hears of each stage (the app's progress bar). `cut_with` runs
     `cut` (same arguments, same result; default: `cut` itself; the app's preparation passes
     pipeline.apart.cut_apart, which runs it in the cut worker process: cut pursuit holds the GIL).
@@ -146,7 +155,8 @@ def compute_superpoints(
     values = np.hstack([features, position_weight * scan.xyz]) if position_weight else features
     if n <= max_points:
         report(0.0, f"superpoints of {n:,} points")
-        labels, edges = cut_with(scan.xyz, features, values, reg, k, sparse_min_size(n, min_size, dense_points, sparse_least))
+        kk = k if dense_points <= 0 or n >= dense_points else min(k, sparse_k)
+        labels, edges = cut_with(scan.xyz, features, values, reg, kk, sparse_min_size(n, min_size, dense_points, sparse_least))
         report(1.0, "superpoints done")
         return Superpoints(labels, adjacency(labels, edges) if edges.size else np.zeros((0, 2), np.int32))
     report(0.0, f"sampling {max_points:,} of {n:,} points")

@@ -101,7 +101,7 @@ def test_merge_small_hand_made():
 
 def test_adjacency_symmetric_and_correct():
     scan, _ = color_scan(jitter=0.01, seed=5)
-    sp = compute_superpoints(scan, reg=0.01, min_size=2)
+    sp = compute_superpoints(scan, reg=0.01, min_size=2, sparse_k=10)
     edges = knn_edges(scan.xyz, 10)
     a, b = sp.labels[edges[:, 0]], sp.labels[edges[:, 1]]
     expected = {(min(x, y), max(x, y)) for x, y in zip(a.tolist(), b.tolist()) if x != y}
@@ -301,6 +301,16 @@ def test_a_10k_point_scan_keeps_its_handle_apart(seed):
     # (IoU 0.54 and 0.42 here); merging only pieces of 2 points or fewer keeps it (0.65, 0.67)
     before, now = handle_iou(sparse, compute_superpoints(sparse, dense_points=0)), handle_iou(sparse, compute_superpoints(sparse))
     assert before < 0.55 and now > 0.6 and now > before + 0.1
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_a_10k_point_scan_cuts_on_a_smaller_neighbour_graph(seed):
+    # with k = 10 neighbours at 10k points the kNN graph reaches across the handle's standoff and
+    # the handle shares superpoints with the front (majority-label IoU 0.65 0.67 0.51 0.61 here);
+    # sparse scans cut on SPARSE_K = 4 neighbours keep it apart (0.93 0.76 0.91 0.80)
+    sparse = cabinet_front(10_000, seed)
+    before, now = handle_iou(sparse, compute_superpoints(sparse, sparse_k=10)), handle_iou(sparse, compute_superpoints(sparse))
+    assert now >= 0.75 and now > before + 0.08
 
 
 def test_a_dense_scan_is_cut_exactly_as_before():
