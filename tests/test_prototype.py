@@ -169,12 +169,18 @@ def two_doors(seed: int, points: int = 4000):
     return replace(make_scan(xyz, rgb, normal, sem, ins, source=f"two_doors_{seed}"), parts=("door",), category="Cabinet")
 
 
-def test_two_touching_boxes_of_one_part_give_two_instances():
+def test_two_touching_boxes_of_one_part_give_two_instances(monkeypatch):
+    import functools
+
+    import pipeline.detectors.prototype as prototype
     from pipeline.instances import group
     from pipeline.scene import Scene
 
     train = [two_doors(s) for s in (0, 1, 2)]
     detector = PrototypeDetector(epochs=200, edges=1)
+    # the training shapes are cut as the test scan below (as dense scans): the edge classifier
+    # learns the seams of that cut (the sparse-scan cut's 4 neighbours make other pieces)
+    monkeypatch.setattr(prototype, "compute_superpoints", functools.partial(compute_superpoints, dense_points=0))
     prompt = detector.tune(train, ["door"])
     assert "edge_w0" in prompt.tensors  # the shapes had adjacent same-part instances to learn from
     test = two_doors(9)

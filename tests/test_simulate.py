@@ -83,7 +83,7 @@ def test_a_proposal_worse_than_nothing_is_undone_first(kettle):
 
 def test_two_gt_instances_in_one_proposed_instance_are_split():
     scan = generate("Table", seed=1, points=3000)
-    sp = compute_superpoints(scan)
+    sp = compute_superpoints(scan, dense_points=0)  # as a dense scan, like the kettle above: the split below needs its coarser pieces
     sem, ins = global_instances(scan.sem, scan.ins)
     session = EditSession(scan, sp, parts=scan.parts, labels=(sem, ins))
     legs = np.unique(ins[sem == scan.parts.index("leg")])

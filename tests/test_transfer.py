@@ -104,7 +104,7 @@ def test_contact_is_weak_across_a_seam_and_strong_within_a_part():
     from tests.test_prototype import two_doors
 
     scan = two_doors(0, points=6000)
-    sp = compute_superpoints(scan)
+    sp = compute_superpoints(scan, dense_points=0)  # as a dense scan (k = 10): this is about contact, not the sparse-scan cut
     strength = contact(scan.xyz, sp)
     ins = np.where(scan.sem >= 0, scan.ins, -1)
     key = np.array([np.bincount(ins[sp.labels == s] + 1).argmax() - 1 for s in range(sp.count)])
