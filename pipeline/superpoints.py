@@ -56,8 +56,8 @@ KNN_WORKERS = 2
 # ("oracle": each superpoint labeled with its true majority part) mIoU on the dev split's 16
 # StorageFurniture test shapes: 84.3 at 50k, 59.4 at 10k; min_size 2 at 10k: 66.3. A smaller k
 # at 10k lifted the oracle further ((k, min_size) = (6, 2) 77.0, (3, 2) 84.4) but the detector
-# labeled its fragments worse (StorageFurniture at 10k, K=8 seed 0: k=3 35.9, k=6 36.9, k=10
-# 42.7 mIoU). Lower reg did not help (0.022: oracle 60.4). Scans of DENSE_POINTS points or more
+# of then labeled its fragments worse (StorageFurniture at 10k, K=8 seed 0: k=3 35.9, k=6 36.9,
+# k=10 42.7 mIoU; pooled metric); re-measured with today's detector below (SPARSE_K). Lower reg did not help (0.022: oracle 60.4). Scans of DENSE_POINTS points or more
 # are cut exactly as before.
 DENSE_POINTS = 50_000
 SPARSE_MIN_SIZE = 2
