@@ -306,6 +306,26 @@ def test_propose_push_and_export(studio):
     c.close()
 
 
+def test_a_failed_propose_says_it_stopped_and_keeps_the_labels(studio, monkeypatch):
+    """A detector error mid-Propose: the panel no longer shows the stage it stopped in, the
+    notification gives the one line, and the session's labels are untouched."""
+    from pipeline.errors import DetectorError
+
+    def refuse():
+        raise DetectorError("the detector refused: label this scan and push it")
+
+    c = connect(studio)
+    s = session_of(studio, c)
+    before = s.sem.copy()
+    monkeypatch.setattr(studio.controller, "detector", refuse)
+    c.click_button("Propose")
+    c.wait(lambda: any(n.get("title") == "Cannot do that" and "refused" in n.get("body", "") for n in c.notifications), 30, "error")
+    c.wait(lambda: "Propose stopped: the detector refused" in c.texts(), 10, "the panel's line")
+    assert "detecting and lifting" not in c.texts() and "rendering views" not in c.texts()
+    assert np.array_equal(s.sem, before)
+    c.close()
+
+
 def test_bad_upload_notifies_and_changes_nothing(studio):
     c = connect(studio)
     before_scans = sorted(p.name for p in studio.project.scans_dir.iterdir())

@@ -9,7 +9,8 @@ import viser
 
 from app.controller import DEFAULT_REG
 from app.tools import TOOLS
-from app.panels import bind
+from app.panels import bind, escape
+from pipeline.errors import PartslipError
 from pipeline import palette
 
 GRANULARITY = (0.01, 0.3)  # cut-pursuit regularization range of the slider
@@ -54,6 +55,9 @@ def build(controller, view) -> None:
                 f"Proposed {segmentation.instances} instances with {controller.detector_spec}"
                 f" (prompt {'v' + str(version) if version is not None else 'untuned'})."
             )
+        except PartslipError as e:  # the panel says it stopped, not the stage it stopped in; the notification says why
+            stage.content = f"Propose stopped: {escape(str(e))}"
+            raise
         finally:
             bar.animated, bar.visible = False, False
 
