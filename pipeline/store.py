@@ -453,10 +453,7 @@ class Store:
             extra["confirmed"] = confirmed
         who = who or _user()
 
-        scan_rel = self._write_scan(scan)
-        self._keep_superpoints(scan, scan_rel, superpoints)
-        if variants:
-            self._keep_variants(scan, scan_rel)
+        scan_rel = self._write_scan_files(scan, superpoints, variants)
         label_rel = f"labels/l-{uuid.uuid4().hex}.npz"
         atomic_save_npz(self.folder / label_rel, sem=sem, ins=ins, parts=np.array(parts, dtype=str), **extra)
 
@@ -496,11 +493,17 @@ class Store:
             (self.folder / label_rel).unlink(missing_ok=True)
             raise
         if not (self.folder / scan_rel).exists():  # a concurrent remove of an identical scan took it
-            self._write_scan(scan)
-            self._keep_superpoints(scan, scan_rel, superpoints)
-            if variants:
-                self._keep_variants(scan, scan_rel)
+            self._write_scan_files(scan, superpoints, variants)
         return shape_id
+
+    def _write_scan_files(self, scan: Scan, superpoints: Superpoints | None, variants: bool) -> str:
+        """Write the scan's points, its superpoints and (unless `variants` is False) its input
+        variants; returns the scan file's path relative to the store."""
+        scan_rel = self._write_scan(scan)
+        self._keep_superpoints(scan, scan_rel, superpoints)
+        if variants:
+            self._keep_variants(scan, scan_rel)
+        return scan_rel
 
     def _keep_superpoints(self, scan: Scan, scan_rel: str, superpoints: Superpoints | None) -> None:
         path = self.folder / superpoints_file(scan_rel)

@@ -56,7 +56,7 @@ KNN_WORKERS = 2
 # ("oracle": each superpoint labeled with its true majority part) mIoU on the dev split's 16
 # StorageFurniture test shapes: 84.3 at 50k, 59.4 at 10k; min_size 2 at 10k: 66.3. A smaller k
 # at 10k lifted the oracle further ((k, min_size) = (6, 2) 77.0, (3, 2) 84.4) but the detector
-# of then labeled its fragments worse (StorageFurniture at 10k, K=8 seed 0: k=3 35.9, k=6 36.9,
+# then labeled its fragments worse (StorageFurniture at 10k, K=8 seed 0: k=3 35.9, k=6 36.9,
 # k=10 42.7 mIoU; pooled metric); re-measured with today's detector below (SPARSE_K). Lower reg did not help (0.022: oracle 60.4). Scans of DENSE_POINTS points or more
 # are cut exactly as before.
 DENSE_POINTS = 50_000
@@ -70,10 +70,15 @@ SPARSE_MIN_SIZE = 2
 SPARSE_K = 4
 
 
+def is_sparse(n: int, dense_points: int = DENSE_POINTS) -> bool:
+    """Whether a scan of n points is cut as a sparse one (`dense_points` 0: never)."""
+    return 0 < dense_points and n < dense_points
+
+
 def sparse_min_size(n: int, min_size: int, dense_points: int = DENSE_POINTS, least: int = SPARSE_MIN_SIZE) -> int:
     """The merge size for a scan of n points: `min_size` from `dense_points` points on, below it
     scaled by n / dense_points (at least `least`, never above `min_size`)."""
-    if dense_points <= 0 or n >= dense_points:
+    if not is_sparse(n, dense_points):
         return min_size
     return min(min_size, max(least, round(min_size * n / dense_points)))
 
@@ -155,7 +160,7 @@ def compute_superpoints(
     values = np.hstack([features, position_weight * scan.xyz]) if position_weight else features
     if n <= max_points:
         report(0.0, f"superpoints of {n:,} points")
-        kk = k if dense_points <= 0 or n >= dense_points else min(k, sparse_k)
+        kk = min(k, sparse_k) if is_sparse(n, dense_points) else k
         labels, edges = cut_with(scan.xyz, features, values, reg, kk, sparse_min_size(n, min_size, dense_points, sparse_least))
         report(1.0, "superpoints done")
         return Superpoints(labels, adjacency(labels, edges) if edges.size else np.zeros((0, 2), np.int32))
