@@ -113,8 +113,7 @@ def features(m: Moments, rot: np.ndarray | None = None, mirror: bool = False) ->
     size = np.log(m.count / m.n)[:, None]
     from pipeline.superpoints import is_sparse
 
-    s = m.count.size
-    given = np.tile([float(m.estimated), float(is_sparse(m.n)), m.estimated * np.log(max(s, 1))], (s, 1))  # INPUT_COLUMNS
+    given = np.tile([float(m.estimated), float(is_sparse(m.n))], (m.count.size, 1))  # INPUT_COLUMNS
     return np.hstack(
         [pos, np.abs(pos), height, border, size, val, shape, axis_main, axis_normal, normal, flat, around, np.log1p(degree)[:, None], given]
     ).astype(np.float32)

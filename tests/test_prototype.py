@@ -236,17 +236,14 @@ def test_descriptors_say_which_input_the_scan_came_as_and_old_prompts_still_read
     assert normals_estimated(turned)  # estimated normals turn with the scan (z-up and other exports)
     noisy = replace(shape, normal=(no_normals.normal + 0.03 * np.random.default_rng(0).normal(size=no_normals.normal.shape)).astype(np.float32))
     assert not normals_estimated(noisy)  # nearly the PCA normals is a file's
-    cuts = {name: (s, compute_superpoints(s)) for name, s in (("file", shape), ("no normals", no_normals), ("10k", sparse))}
-    given = {name: np.unique(features(moments(s, sp))[:, -3:], axis=0) for name, (s, sp) in cuts.items()}
-    assert all(len(v) == 1 for v in given.values())  # one value per scan
-    grain = np.float32(np.log(cuts["no normals"][1].count))  # how finely estimated normals cut it
-    assert {k: tuple(v[0]) for k, v in given.items()} == {"file": (0, 1, 0), "no normals": (1, 1, grain), "10k": (0, 1, 0)}  # 20k points: sparse
+    given = {name: features(moments(s, compute_superpoints(s)))[:, -2:] for name, s in (("file", shape), ("no normals", no_normals), ("10k", sparse))}
+    assert {k: tuple(np.unique(v, axis=0)[0]) for k, v in given.items()} == {"file": (0, 1), "no normals": (1, 1), "10k": (0, 1)}  # 20k points: sparse
     # a prompt fitted before the columns existed reads the columns it was fitted on
     small = generate("Kettle", seed=4, points=3000)
     sp = compute_superpoints(small)
     prompt = PrototypeDetector(epochs=20).tune([small], small.parts)
     t = dict(prompt.tensors)
-    width = t["mean"].size - 3
+    width = t["mean"].size - 2
     t.update(mean=t["mean"][:width], std=t["std"][:width], w0=t["w0"][:, :width])
     t = {k: v for k, v in t.items() if not k.startswith("knn_") and k != "orient_x"}
     old = Prompt(tensors=t, meta={k: v for k, v in prompt.meta.items() if k != "gbm"})
