@@ -33,7 +33,6 @@ class Moments:
     hull: np.ndarray  # (H, 3) points whose bounding box is the scan's under any rotation
     adjacency: sparse.csr_matrix  # (S, S) neighbour weights (the neighbour's size)
     n: int  # points in the scan
-    estimated: bool = False  # the scan's normals are the loader's estimated ones (`normals_estimated`)
 
 
 def _hull_points(xyz: np.ndarray) -> np.ndarray:
@@ -58,29 +57,7 @@ def moments(scan: Scan, sp: Superpoints) -> Moments:
     normal = scan.normal.astype(np.float64)
     e = sp.edges.astype(np.int64)
     adj = sparse.coo_matrix((np.r_[cnt[e[:, 1]], cnt[e[:, 0]]], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(s, s)).tocsr()
-    return Moments(cnt, mu, cov, mean(normal), _hull_points(xyz), adj, scan.n, normals_estimated(scan))
-
-
-ESTIMATED_SAMPLE = 200  # points whose normals `normals_estimated` recomputes
-ESTIMATED_SHARE = 0.9  # of them this share must match (|cos| > 0.999) the scan's
-
-
-def normals_estimated(scan: Scan) -> bool:
-    """Whether the scan carries the loader's estimated normals (`pipeline.scan.estimate_normals`,
-    the kNN PCA below KNN_NORMALS_MAX points) rather than its file's: recomputed on a seeded sample
-    of points, they match exactly (file normals: 98.8% parallel, not identical). Regime columns
-    in `features`: see INPUT_COLUMNS."""
-    from scipy.spatial import cKDTree
-
-    from pipeline.scan import KNN_NORMALS_MAX, _neighbourhood_normals
-
-    n = scan.n
-    if n < 32 or n > KNN_NORMALS_MAX:
-        return False
-    idx = np.random.default_rng(0).choice(n, min(ESTIMATED_SAMPLE, n), replace=False)
-    _, nbr = cKDTree(scan.xyz).query(scan.xyz[idx], k=16)
-    est = _neighbourhood_normals(scan.xyz.astype(np.float64)[nbr])
-    return float(np.mean(np.abs(np.einsum("ni,ni->n", est, scan.normal[idx])) > 0.999)) > ESTIMATED_SHARE
+    return Moments(cnt, mu, cov, mean(normal), _hull_points(xyz), adj, scan.n)
 
 
 def features(m: Moments, rot: np.ndarray | None = None, mirror: bool = False) -> np.ndarray:
@@ -111,9 +88,6 @@ def features(m: Moments, rot: np.ndarray | None = None, mirror: bool = False) ->
     border = 1.0 - np.abs(pos).max(axis=1, keepdims=True)  # 0 on the object's bounding box
     height = (pos[:, 1:2] + 1) / 2
     size = np.log(m.count / m.n)[:, None]
-    from pipeline.superpoints import is_sparse
-
-    given = np.tile([float(m.estimated), float(is_sparse(m.n))], (m.count.size, 1))  # INPUT_COLUMNS
     return np.hstack(
-        [pos, np.abs(pos), height, border, size, val, shape, axis_main, axis_normal, normal, flat, around, np.log1p(degree)[:, None], given]
+        [pos, np.abs(pos), height, border, size, val, shape, axis_main, axis_normal, normal, flat, around, np.log1p(degree)[:, None]]
     ).astype(np.float32)

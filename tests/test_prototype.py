@@ -223,29 +223,3 @@ def test_augmented_tuning_fits_the_variants_too():
     augmented = PrototypeDetector(epochs=20).tune(train, train[0].parts)
     assert augmented.meta["superpoints"] > plain.meta["superpoints"]
     assert from_spec("augment=0", False) == PrototypeDetector(augment=0)
-
-
-def test_descriptors_say_which_input_the_scan_came_as_and_old_prompts_still_read_them():
-    from pipeline.detectors.prototype import VARIANT_POINTS, input_variants
-    from pipeline.features import features, moments, normals_estimated
-
-    shape = generate("Kettle", seed=4, points=2 * VARIANT_POINTS)
-    no_normals, sparse = input_variants(shape)
-    assert not normals_estimated(shape) and normals_estimated(no_normals) and not normals_estimated(sparse)
-    turned = replace(no_normals, xyz=no_normals.xyz[:, [2, 0, 1]].copy(), normal=no_normals.normal[:, [2, 0, 1]].copy())
-    assert normals_estimated(turned)  # estimated normals turn with the scan (z-up and other exports)
-    noisy = replace(shape, normal=(no_normals.normal + 0.03 * np.random.default_rng(0).normal(size=no_normals.normal.shape)).astype(np.float32))
-    assert not normals_estimated(noisy)  # nearly the PCA normals is a file's
-    given = {name: features(moments(s, compute_superpoints(s)))[:, -2:] for name, s in (("file", shape), ("no normals", no_normals), ("10k", sparse))}
-    assert {k: tuple(np.unique(v, axis=0)[0]) for k, v in given.items()} == {"file": (0, 1), "no normals": (1, 1), "10k": (0, 1)}  # 20k points: sparse
-    # a prompt fitted before the columns existed reads the columns it was fitted on
-    small = generate("Kettle", seed=4, points=3000)
-    sp = compute_superpoints(small)
-    prompt = PrototypeDetector(epochs=20).tune([small], small.parts)
-    t = dict(prompt.tensors)
-    width = t["mean"].size - 2
-    t.update(mean=t["mean"][:width], std=t["std"][:width], w0=t["w0"][:, :width])
-    t = {k: v for k, v in t.items() if not k.startswith("knn_") and k != "orient_x"}
-    old = Prompt(tensors=t, meta={k: v for k, v in prompt.meta.items() if k != "gbm"})
-    pred, conf = classify(old, small, sp, small.parts)
-    assert pred.shape == (sp.count,) and np.isfinite(conf).all()

@@ -229,15 +229,9 @@ def shape_superpoints(shape: Scan) -> Superpoints:
     return compute_superpoints(shape)
 
 
-def prompt_columns(tensors: dict[str, np.ndarray], x: np.ndarray) -> np.ndarray:
-    """The descriptors a prompt was fitted on: a prompt saved before a column was added at the
-    end of `pipeline.features.features` (INPUT_COLUMNS) reads the columns it knows and keeps working."""
-    return x[:, : tensors["mean"].size] if x.shape[1] > tensors["mean"].size else x
-
-
 def _forward(tensors: dict[str, np.ndarray], x: np.ndarray) -> np.ndarray:
     """Class probabilities (S, 1 + parts) of the fitted MLP, in numpy (no torch at detect time)."""
-    h = (prompt_columns(tensors, x) - tensors["mean"]) / tensors["std"]
+    h = (x - tensors["mean"]) / tensors["std"]
     h = np.maximum(h @ tensors["w0"].T + tensors["b0"], 0)
     h = np.maximum(h @ tensors["w1"].T + tensors["b1"], 0)
     z = h @ tensors["w2"].T + tensors["b2"]
@@ -383,7 +377,7 @@ def predict(prompt: Prompt, scan: Scan, sp: Superpoints, parts: Sequence[str]) -
     known = list(prompt.meta.get("parts", []))
     m = moments(scan, sp)
     rot, _ = orient(prompt.tensors, m)
-    x = prompt_columns(prompt.tensors, features(m, rot))
+    x = features(m, rot)
     probs = members(prompt.tensors, prompt.meta, _forward(prompt.tensors, x), x)
     probs = smooth(blend(prompt.tensors, probs, scan.xyz @ rot.T, m.hull @ rot.T, sp), m, SMOOTH)
     cols = [known.index(p) + 1 if p in known else -1 for p in parts]
