@@ -10,6 +10,28 @@ detector picks the scan's canonical frame (`pipeline.detectors.prototype.orient`
 Normals are used as given: flipping them to point away from the centroid (as the loader orients
 estimated ones) cost 3.5 mIoU and 8 mAP50 at K=8 on the dev split (seed 0: 50.0/23.6 against
 53.5/32.0), the scans' own normals carry which side of a surface was seen.
+
+Scans without normals (issue 11, h11v): the loss is the cut's granularity, not the estimated
+normals as descriptors. On the dev split's Bottle_3615 (K=8, seed 0) lid IoU is 96.2 with file
+normals on their cut, 96.8 with estimated normals on that same cut, 58.8 with estimated normals
+on their own cut and 54.2 with file normals on the estimated normals' cut: estimated normals vary
+more on the small curved lid (neighbour cos 0.68 against 0.85), so it is cut into 118 flat
+pieces instead of 34, each looking like the body's wall. The oracle of that cut is as good
+(98.4 against 99.7), and neither a coarser cut (reg 0.1), k=32 normals, a sign-free normal
+embedding nor smoothed normals gave fewer than 107 lid pieces. Measured and not kept (dev split,
+K=8, `python -m tests.robustness`, canonical / no normals / 10k mIoU; main: 58.3 / 54.5 / 54.4
+over seeds 0 1 2, 58.5 / 54.5 / 54.2 on seed 0, where drawing the variant rows with another
+seed alone gave 57.7 / 54.4 / 52.9):
+- log(superpoint count) as a column on every scan: 56.4 / 57.2 / 53.9 (3 seeds; canonical mAP50
+  49.6): the scans without normals gain 2.7 but each training shape's count is also its identity;
+- flags "normals estimated" (recomputed on 200 points: the loader's PCA normals match exactly)
+  and "under 50k points": 58.0 / 54.1 / 53.7 (3 seeds; 1-shot 52.0 / 50.4); with log(count)
+  only on scans with estimated normals: 57.7 / 54.3 / 53.7 (3 seeds);
+- pooled moments of each superpoint and its neighbours (size, spreads, shape, axis, normal):
+  56.9 / 50.5 / 52.0 (seed 0, with the next);
+- variant rows drawn per variant (prototype.VARIANT_SHARE split evenly): 56.3 / 53.6 / 52.1
+  (seed 0); the two variants' cuts are about as fine already (three Bottle test shapes: 465-746
+  superpoints without normals, 557-814 at 10k), so it changed little but which rows were drawn.
 """
 
 from __future__ import annotations
