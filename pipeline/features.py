@@ -23,9 +23,9 @@ K=8, `python -m tests.robustness`, canonical / no normals / 10k mIoU; main: 58.3
 over seeds 0 1 2, 58.5 / 54.5 / 54.2 on seed 0, where drawing the variant rows with another
 seed alone gave 57.7 / 54.4 / 52.9):
 - log(superpoint count) as a column on every scan: 56.4 / 57.2 / 53.9 (3 seeds; canonical mAP50
-  49.6): the scans without normals gain 2.7 but each training shape's count is also its identity;
+  49.7): the scans without normals gain 2.7 but each training shape's count is also its identity;
 - flags "normals estimated" (recomputed on 200 points: the loader's PCA normals match exactly)
-  and "under 50k points": 58.0 / 54.1 / 53.7 (3 seeds; 1-shot 52.0 / 50.4); with log(count)
+  and "under 50k points": 58.1 / 54.1 / 53.7 (3 seeds; 1-shot 52.0 / 50.4); with log(count)
   only on scans with estimated normals: 57.7 / 54.3 / 53.7 (3 seeds);
 - pooled moments of each superpoint and its neighbours (size, spreads, shape, axis, normal):
   56.9 / 50.5 / 52.0 (seed 0, with the next);
