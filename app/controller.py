@@ -41,6 +41,7 @@ from app.orienting import OrientActions
 from app.reviewing import ReviewActions
 from app.tools import ToolActions
 from pipeline.apart import superpoints_apart
+from pipeline.borders import model_of
 from pipeline.errors import PartslipError, ScanError
 from pipeline.preparation import Preparation
 from pipeline.project import Project
@@ -293,6 +294,7 @@ class Controller(ToolActions, ReviewActions, OrientActions):
         detections, segmentation, probabilities = presented(scene, session.parts, detector, prompt)
         session.set_segmentation(segmentation)
         session.set_probabilities(probabilities)
+        session.set_borders(model_of(prompt))  # pipeline.borders: the store's learned instance borders
         view.active_instance = None
         progress(1.0, f"{segmentation.instances} instances from {detections.m} boxes")
         return detections, segmentation, version

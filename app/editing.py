@@ -337,6 +337,11 @@ class EditSession:
         self._regions.get(self.scan, levels)
         self.set_levels(levels)
 
+    def set_borders(self, model: str | None) -> None:
+        """The category's learned border model (pipeline.borders; None: the hand-made affinity).
+        The region graph is rebuilt with it on the next region click (about a second at 50k points)."""
+        self._regions.set_borders(model)
+
     def set_probabilities(self, probabilities: np.ndarray | None) -> None:
         """(N, parts) per-point part probabilities of the detector (None: geometry only)."""
         with self.lock:

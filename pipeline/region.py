@@ -89,6 +89,7 @@ SPLIT_FREE = True  # points of an atom holding seeds of both signs are not tied 
 CG_STEPS = 60  # conjugate-gradient steps of the point-level walker (warm-started at the atom cut)
 RINGS = 6  # point-level refinement reaches this many kNN hops from the atom-level border
 CREASE = 0.05  # point edges below this affinity split a superpoint into atoms
+LEARNED_CREASE = 0.15  # ... with a learned border affinity (hand x P(same)): leave-one-out on fused Table, best reachable IoU 0.77 at 0.05, 0.81 at 0.15, 0.80 at 0.3
 MIN_ATOM = 5  # smaller pieces of a superpoint are specks, not atoms
 # Scans of more points than this get their region graph and levels on the superpoints' own voxel
 # sample (pipeline.superpoints.voxel_sample): at 2M points the full point graph held ~1.8 GB and a
@@ -110,6 +111,7 @@ class PointGraph:
     node_of: np.ndarray | None = None  # (N,) the node standing for each scan point (its voxel's sample)
     xyz: np.ndarray | None = None  # (N, 3) the scan's points (a sampled graph's), not copied
     tree: cKDTree | None = None  # over the sample's points
+    crease: float = CREASE  # edges below this affinity split superpoints into atoms (LEARNED_CREASE: a learned affinity)
 
     @property
     def n(self) -> int:
@@ -136,15 +138,17 @@ class Level:
         return len(self.size)
 
 
-def point_graph(scan: Scan, k: int = 10, max_points: int | None = None) -> PointGraph:
+def point_graph(scan: Scan, k: int = 10, max_points: int | None = None, borders: str | None = None) -> PointGraph:
     """kNN edges and their affinities; computed once per scan. Above `max_points` points
-    (default SAMPLE_ABOVE), the graph of the scan's voxel sample, with the node of every point."""
+    (default SAMPLE_ABOVE), the graph of the scan's voxel sample, with the node of every point.
+    `borders`: a border model learned from the category's stored shapes (pipeline.borders); the
+    affinity is then the hand-made one times its P(same instance) (`borders.combine`)."""
     max_points = SAMPLE_ABOVE if max_points is None else max_points
     if scan.n > max_points:
         grid = voxel_sample(scan.xyz, max_points)
         sub = scan.subset(grid.idx)
-        g = point_graph(sub, k, max_points=grid.idx.size)
-        return PointGraph(g.edges, g.affinity, g.degree, g.weights, grid.idx, sample_of_points(grid, scan.xyz), scan.xyz, cKDTree(sub.xyz))
+        g = point_graph(sub, k, max_points=grid.idx.size, borders=borders)
+        return PointGraph(g.edges, g.affinity, g.degree, g.weights, grid.idx, sample_of_points(grid, scan.xyz), scan.xyz, cKDTree(sub.xyz), g.crease)
     edges = knn_edges(scan.xyz, k)
     u, v = edges[:, 0], edges[:, 1]
     x, n = scan.xyz.astype(np.float64), scan.normal.astype(np.float64)
@@ -158,18 +162,25 @@ def point_graph(scan: Scan, k: int = 10, max_points: int | None = None) -> Point
     color = COLOR * np.linalg.norm(scan.rgb[u].astype(np.float64) - scan.rgb[v], axis=1) / (255.0 * np.sqrt(3.0))
     gap = GAP * np.maximum(d / max(float(np.median(d)), 1e-12) - 1.0, 0.0)
     affinity = np.exp(-(bend + color + gap))
+    crease = CREASE
+    if borders:
+        from pipeline import borders as learned
+
+        affinity = learned.combine(affinity, learned.same_probability(borders, scan, edges))
+        crease = LEARNED_CREASE
     degree = np.bincount(u, affinity, scan.n) + np.bincount(v, affinity, scan.n)
     n_ = scan.n
     weights = sparse.coo_matrix((np.r_[affinity, affinity], (np.r_[u, v], np.r_[v, u])), shape=(n_, n_)).tocsr()
-    return PointGraph(edges, affinity, degree, weights)
+    return PointGraph(edges, affinity, degree, weights, crease=crease)
 
 
 def atoms(graph: PointGraph, labels: np.ndarray, min_size: int = MIN_ATOM) -> np.ndarray:
     """(N,) pieces of each superpoint between its inner creases: the connected components of its
-    points over edges with affinity >= CREASE; pieces under `min_size` points rejoin their
-    superpoint's largest piece. So a cut can run through a superpoint that straddles a crease."""
+    points over edges with affinity >= the graph's crease (CREASE, or LEARNED_CREASE); pieces
+    under `min_size` points rejoin their superpoint's largest piece. So a cut can run through a
+    superpoint that straddles a crease."""
     e = graph.edges
-    keep = (labels[e[:, 0]] == labels[e[:, 1]]) & (graph.affinity >= CREASE)
+    keep = (labels[e[:, 0]] == labels[e[:, 1]]) & (graph.affinity >= graph.crease)
     n = graph.n
     adj = sparse.coo_matrix((np.ones(int(keep.sum())), (e[keep, 0], e[keep, 1])), shape=(n, n))
     comp = connected_components(adj, directed=False)[1].astype(np.int64)
@@ -638,14 +649,22 @@ class RegionCache:
         self._scan: Scan | None = None
         self._graph: PointGraph | None = None
         self._levels: dict[int, tuple[Superpoints, Level]] = {}
+        self._borders: str | None = None  # the category's learned border model (pipeline.borders)
+        self._built_with: str | None = None
+
+    def set_borders(self, model: str | None) -> None:
+        """Use a learned border model (None: the hand-made affinity); the graph is rebuilt on next use."""
+        with self._lock:
+            self._borders = model or None
 
     def get(self, scan: Scan, partitions: list[Superpoints]) -> tuple[PointGraph, list[Level]]:
         with self._lock:
             return self._get(scan, partitions)
 
     def _get(self, scan: Scan, partitions: list[Superpoints]) -> tuple[PointGraph, list[Level]]:
-        if self._scan is not scan:
-            self._scan, self._graph, self._levels = scan, point_graph(scan), {}
+        if self._scan is not scan or self._built_with != self._borders:
+            self._scan, self._graph, self._levels = scan, point_graph(scan, borders=self._borders), {}
+            self._built_with = self._borders
         out = []
         for sp in partitions:
             hit = self._levels.get(id(sp))

@@ -495,6 +495,9 @@ class PrototypeDetector:
         }
         if gbm:
             meta["gbm"] = gbm
+        from pipeline import borders
+
+        meta.update(borders.prompt_meta(labeled, self.seed))  # pipeline.borders: instance borders learned from the store
         return Prompt(tensors=tensors, meta=meta)
 
     def _fit(

@@ -1,0 +1,203 @@
+"""A border affinity learned from the store: where part instances meet, per point-graph edge.
+
+Why: the hand-made affinity of `pipeline.region.point_graph` (normal bend, concave crease, color,
+gap) sees the grooves of flush drawers and door edges, but measured on StorageFurniture 10-25% of
+the edges that cross a ground-truth instance border keep an affinity above 0.5, and those join the
+two sides: at the finest superpoint level half the instances could not reach IoU 0.9 at all. A
+store holds what the hand-made terms lack: shapes of the category labeled per instance, i.e.
+examples of where borders run. So per edge (u, v) a few cheap, orientation-free features (the hand
+terms, plus multi-scale local shape around u and v: linearity / planarity / curvature, the normal's
+deviation from its neighbourhood's, the point's offset from its neighbourhood's centroid along its
+normal, v's height over u's tangent plane, all relative to the local spacing) and a small LightGBM
+classifier of "u and v carry different instances" fit on a balanced sample of the stored shapes'
+edges. A new scan's affinity is the hand affinity times P(same instance) (`combine`).
+
+The model is LightGBM's own text (`model_to_string`) in the prompt's meta: no file runs code.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import OrderedDict
+from functools import lru_cache
+from typing import Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pipeline.scan import Scan
+
+SCALES = (10, 30)  # neighbourhood sizes (kNN) of the local shape features
+EDGE_ROWS = 300_000  # at most this many sampled edges over the stored shapes
+SHAPE_CROSS = 20_000  # per stored shape: at most this many edges crossing an instance border
+SHAPE_SAME = 2_000  # ... and as many inside one instance, at least this many
+ROUNDS = 150  # boosting rounds
+META_KEY = "borders"  # prompt.meta[META_KEY]: the model's text
+MIN_SHAPES = 1  # stored shapes needed before a learned affinity replaces nothing
+_CACHE: OrderedDict = OrderedDict()  # per stored shape (by content): its sampled edge rows
+CACHE_SHAPES = 64
+
+
+def point_context(xyz: np.ndarray, normal: np.ndarray, scales: Sequence[int] = SCALES) -> tuple[np.ndarray, float]:
+    """(N, F) per-point local shape at each kNN scale and the median neighbour spacing:
+    linearity, planarity, curvature (covariance eigenvalues), 1 - |n . mean neighbour normal|,
+    and the point's signed offset from its neighbourhood's centroid along its normal / spacing
+    (negative in a groove)."""
+    x = xyz.astype(np.float64)
+    n = normal.astype(np.float64)
+    kmax = min(max(scales), len(x) - 1)
+    dist, nbr = cKDTree(x).query(x, k=kmax + 1, workers=2)
+    spacing = float(np.median(dist[:, 1])) if len(x) > 1 else 1.0
+    spacing = max(spacing, 1e-12)
+    cols = []
+    for k in scales:
+        k = min(k, kmax)
+        nb = nbr[:, 1 : k + 1]
+        p = x[nb]  # (N, k, 3)
+        c = p.mean(axis=1)
+        q = p - c[:, None]
+        cov = np.einsum("nki,nkj->nij", q, q) / k
+        ev = np.linalg.eigvalsh(cov)[:, ::-1]  # descending
+        ev = np.maximum(ev, 0.0)
+        s = ev.sum(axis=1) + 1e-18
+        l1 = ev[:, 0] + 1e-18
+        mean_n = n[nb].mean(axis=1)
+        mean_n /= np.linalg.norm(mean_n, axis=1, keepdims=True) + 1e-12
+        cols += [
+            (ev[:, 0] - ev[:, 1]) / l1,
+            (ev[:, 1] - ev[:, 2]) / l1,
+            ev[:, 2] / s,
+            1.0 - np.abs(np.einsum("ij,ij->i", n, mean_n)),
+            np.einsum("ij,ij->i", x - c, n) / spacing,
+            dist[:, k] / spacing,
+        ]
+    return np.stack(cols, axis=1).astype(np.float32), spacing
+
+
+def edge_features(scan: Scan, edges: np.ndarray, context: tuple[np.ndarray, float] | None = None) -> np.ndarray:
+    """(E, F) float32 features of each edge (u, v), symmetric in u and v and free of the scan's
+    orientation: the hand terms (1 - cos normals, concave flag, color difference, length over the
+    median spacing), the heights of each point over the other's tangent plane, and per context
+    feature the min, max and absolute difference of its values at u and v."""
+    ctx, spacing = point_context(scan.xyz, scan.normal) if context is None else context
+    u, v = edges[:, 0], edges[:, 1]
+    x, n = scan.xyz.astype(np.float64), scan.normal.astype(np.float64)
+    delta = x[v] - x[u]
+    d = np.linalg.norm(delta, axis=1)
+    cos = np.clip(np.einsum("ij,ij->i", n[u], n[v]), -1.0, 1.0)
+    hu = np.einsum("ij,ij->i", delta, n[u]) / spacing  # v over u's tangent plane
+    hv = -np.einsum("ij,ij->i", delta, n[v]) / spacing  # u over v's
+    concave = (np.maximum(hu, hv) > 0).astype(np.float64)
+    rgb = scan.rgb.astype(np.float64) / 255.0
+    color = np.linalg.norm(rgb[u] - rgb[v], axis=1)
+    along = np.abs(np.einsum("ij,ij->i", delta, n[u] + n[v])) / (d * np.linalg.norm(n[u] + n[v], axis=1) + 1e-12)
+    cu, cv = ctx[u], ctx[v]
+    cols = [1.0 - cos, concave, color, d / spacing, np.maximum(hu, hv), np.minimum(hu, hv), along]
+    out = np.concatenate([np.stack(cols, axis=1), np.minimum(cu, cv), np.maximum(cu, cv), np.abs(cu - cv)], axis=1)
+    return out.astype(np.float32)
+
+
+def edge_labels(sem: np.ndarray, ins: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """(E,) 1 where u and v carry different instances or parts, or one of them none."""
+    from app.labels import global_instances
+
+    _, g = global_instances(sem, ins)
+    return (g[edges[:, 0]] != g[edges[:, 1]]).astype(np.int8)
+
+
+def shape_rows(shape: Scan, edges: np.ndarray | None = None, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A labeled shape's (features, labels) on a sample of its edges: its crossing edges (at most
+    SHAPE_CROSS) and as many others (at least SHAPE_SAME), about balanced, so P(same) is not
+    swamped by the ~99.5% of edges inside instances; only edges between points the user
+    confirmed, where known."""
+    from pipeline.superpoints import knn_edges
+
+    edges = knn_edges(shape.xyz, 10) if edges is None else edges
+    y = edge_labels(shape.sem, shape.ins, edges)
+    confirmed = getattr(shape, "confirmed", None)
+    ok = np.ones(len(edges), bool) if confirmed is None else (confirmed[edges[:, 0]] & confirmed[edges[:, 1]])
+    rng = np.random.default_rng(seed)
+    cross, same = np.flatnonzero(ok & (y == 1)), np.flatnonzero(ok & (y == 0))
+    cross = rng.permutation(cross)[:SHAPE_CROSS]
+    same = rng.permutation(same)[: max(len(cross), SHAPE_SAME)]
+    pick = np.sort(np.r_[cross, same])
+    return edge_features(shape, edges[pick]), y[pick]
+
+
+def cached_rows(shape: Scan) -> tuple[np.ndarray, np.ndarray]:
+    """`shape_rows`, remembered by content (each push re-tunes on the whole store)."""
+    digest = hashlib.sha1(repr((SHAPE_CROSS, SHAPE_SAME, SCALES)).encode())
+    for a in (shape.xyz, shape.normal, shape.rgb, shape.sem, shape.ins, getattr(shape, "confirmed", None)):
+        digest.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
+    key = digest.hexdigest()
+    if key not in _CACHE:
+        _CACHE[key] = shape_rows(shape)
+        while len(_CACHE) > CACHE_SHAPES:
+            _CACHE.popitem(last=False)
+    _CACHE.move_to_end(key)
+    return _CACHE[key]
+
+
+def fit(shapes: Sequence[Scan], rows: int = EDGE_ROWS, seed: int = 0, rounds: int = ROUNDS) -> str | None:
+    """LightGBM's text of a border classifier over the labeled shapes' edges (None: no shape
+    with both kinds of edges). Above `rows` sampled edges, a random `rows` of them."""
+    labeled = [s for s in shapes if s.sem is not None]
+    if not labeled:
+        return None
+    parts = [cached_rows(s) for s in labeled]
+    x = np.concatenate([p[0] for p in parts])
+    y = np.concatenate([p[1] for p in parts])
+    if len(np.unique(y)) < 2:
+        return None
+    if len(y) > rows:
+        keep = np.sort(np.random.default_rng(seed).permutation(len(y))[:rows])
+        x, y = x[keep], y[keep]
+    import lightgbm as lgb
+
+    params = {
+        "objective": "binary", "learning_rate": 0.1, "num_leaves": 31, "min_data_in_leaf": 50,
+        "feature_fraction": 0.8, "bagging_fraction": 0.8, "bagging_freq": 1, "lambda_l2": 1.0,
+        "seed": seed, "deterministic": True, "num_threads": 1, "verbose": -1,
+    }
+    booster = lgb.train(params, lgb.Dataset(x, label=y), num_boost_round=rounds)
+    return booster.model_to_string()
+
+
+@lru_cache(maxsize=4)
+def _booster(digest: str, text: str):
+    import lightgbm as lgb
+
+    return lgb.Booster(model_str=text)
+
+
+def same_probability(text: str, scan: Scan, edges: np.ndarray) -> np.ndarray:
+    """(E,) P(u and v belong to one instance) under the model `text`."""
+    booster = _booster(hashlib.sha1(text.encode()).hexdigest(), text)
+    p_cross = np.asarray(booster.predict(edge_features(scan, edges), num_threads=1), np.float64)
+    return 1.0 - p_cross
+
+
+def combine(hand: np.ndarray, same: np.ndarray, how: str = "multiply") -> np.ndarray:
+    """The affinity a region click uses from the hand affinity and P(same instance)."""
+    if how == "replace":
+        return same
+    if how == "min":
+        return np.minimum(hand, same)
+    return hand * same
+
+
+def prompt_meta(shapes: Sequence[Scan], seed: int = 0) -> dict:
+    """{META_KEY: model text} for a prompt's meta, fit on the tuned shapes ({} when nothing to
+    learn from): the one hook the prototype's tune calls."""
+    labeled = [s for s in shapes if s.sem is not None]
+    if len(labeled) < MIN_SHAPES:
+        return {}
+    text = fit(labeled, seed=seed)
+    return {META_KEY: text} if text else {}
+
+
+def model_of(prompt) -> str | None:
+    """The learned border model a prompt carries (None: none, or not a text)."""
+    meta = getattr(prompt, "meta", None) or {}
+    text = meta.get(META_KEY)
+    return text if isinstance(text, str) and text.startswith("tree") else None
