@@ -31,9 +31,10 @@ SCALES = (10, 30)  # neighbourhood sizes (kNN) of the local shape features
 EDGE_ROWS = 300_000  # at most this many sampled edges over the stored shapes
 SHAPE_CROSS = 20_000  # per stored shape: at most this many edges crossing an instance border
 SHAPE_SAME = 2_000  # ... and as many inside one instance, at least this many
-ROUNDS = 150  # boosting rounds
+ROUNDS = 60  # boosting rounds (150 rounds of 31 leaves: best reachable IoU on Table 0.813 against 0.801 at 50 x 15, at 3x the predict time)
 META_KEY = "borders"  # prompt.meta[META_KEY]: the model's text
-MIN_SHAPES = 1  # stored shapes needed before a learned affinity replaces nothing
+MIN_SHAPES = 1  # stored shapes needed before a border model is learned
+LEARN = True  # False: prompts carry no border model (region clicks keep the hand-made affinity)
 _CACHE: OrderedDict = OrderedDict()  # per stored shape (by content): its sampled edge rows
 CACHE_SHAPES = 64
 
@@ -56,7 +57,7 @@ def point_context(xyz: np.ndarray, normal: np.ndarray, scales: Sequence[int] = S
         p = x[nb]  # (N, k, 3)
         c = p.mean(axis=1)
         q = p - c[:, None]
-        cov = np.einsum("nki,nkj->nij", q, q) / k
+        cov = np.matmul(q.transpose(0, 2, 1), q) / k
         ev = np.linalg.eigvalsh(cov)[:, ::-1]  # descending
         ev = np.maximum(ev, 0.0)
         s = ev.sum(axis=1) + 1e-18
@@ -155,7 +156,7 @@ def fit(shapes: Sequence[Scan], rows: int = EDGE_ROWS, seed: int = 0, rounds: in
     import lightgbm as lgb
 
     params = {
-        "objective": "binary", "learning_rate": 0.1, "num_leaves": 31, "min_data_in_leaf": 50,
+        "objective": "binary", "learning_rate": 0.1, "num_leaves": 15, "min_data_in_leaf": 50,
         "feature_fraction": 0.8, "bagging_fraction": 0.8, "bagging_freq": 1, "lambda_l2": 1.0,
         "seed": seed, "deterministic": True, "num_threads": 1, "verbose": -1,
     }
@@ -190,7 +191,7 @@ def prompt_meta(shapes: Sequence[Scan], seed: int = 0) -> dict:
     """{META_KEY: model text} for a prompt's meta, fit on the tuned shapes ({} when nothing to
     learn from): the one hook the prototype's tune calls."""
     labeled = [s for s in shapes if s.sem is not None]
-    if len(labeled) < MIN_SHAPES:
+    if not LEARN or len(labeled) < MIN_SHAPES:
         return {}
     text = fit(labeled, seed=seed)
     return {META_KEY: text} if text else {}

@@ -38,6 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--category", required=True)
     parser.add_argument("--detector", default=None, help="detector spec (default: prototype)")
     parser.add_argument("--limit", type=int, default=None, help="label at most this many shapes")
+    parser.add_argument("--skip", type=int, default=0, help="leave out the first N shapes (file order) before --limit: judge on shapes not tuned on")
     parser.add_argument("--project", default=None, help="project folder for the store (default: a temporary one)")
     parser.add_argument("--orders", type=int, default=1, help="label the shapes in this many orders (the file order, then seeded shuffles)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the shuffled orders")
@@ -77,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
     files = [f for f in scan_files(Path(args.data)) if _category(f) == args.category]
     if not files:
         raise ScanError(f"{args.data}: holds no labeled scans of category {args.category!r}; check --category")
+    files = files[args.skip :]
     files = files[: args.limit] if args.limit else files
     scans, ids = [load_labeled(f) for f in files], [f.stem for f in files]
     rng = np.random.default_rng(args.seed)
