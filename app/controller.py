@@ -294,7 +294,7 @@ class Controller(ToolActions, ReviewActions, OrientActions):
         detections, segmentation, probabilities = presented(scene, session.parts, detector, prompt)
         session.set_segmentation(segmentation)
         session.set_probabilities(probabilities)
-        session.set_borders(model_of(prompt))  # pipeline.borders: the store's learned instance borders
+        session.set_borders(model_of(prompt), warm=True)  # pipeline.borders: the store's learned instance borders
         view.active_instance = None
         progress(1.0, f"{segmentation.instances} instances from {detections.m} boxes")
         return detections, segmentation, version

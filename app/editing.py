@@ -337,10 +337,11 @@ class EditSession:
         self._regions.get(self.scan, levels)
         self.set_levels(levels)
 
-    def set_borders(self, model: str | None) -> None:
+    def set_borders(self, model: str | None, warm: bool = False) -> None:
         """The category's learned border model (pipeline.borders; None: the hand-made affinity).
-        The region graph is rebuilt with it on the next region click (about a second at 50k points)."""
-        self._regions.set_borders(model)
+        The region graph is rebuilt with it on the next region click (about 1.5 s CPU at 50k
+        points), or now in a background thread (`warm`: the app, after Propose)."""
+        self._regions.set_borders(model, (self.scan, list(self.levels)) if warm else None)
 
     def set_probabilities(self, probabilities: np.ndarray | None) -> None:
         """(N, parts) per-point part probabilities of the detector (None: geometry only)."""

@@ -178,8 +178,14 @@ def same_probability(text: str, scan: Scan, edges: np.ndarray) -> np.ndarray:
     return 1.0 - p_cross
 
 
-def combine(hand: np.ndarray, same: np.ndarray, how: str = "multiply") -> np.ndarray:
+COMBINE = "multiply"  # how the hand affinity and P(same) combine (combine)
+SHARPEN = 1.0  # P(same) is read as min(1, SHARPEN * P): above 1/SHARPEN an edge is not a border at all
+
+
+def combine(hand: np.ndarray, same: np.ndarray, how: str | None = None) -> np.ndarray:
     """The affinity a region click uses from the hand affinity and P(same instance)."""
+    how = how or COMBINE
+    same = np.minimum(SHARPEN * same, 1.0)
     if how == "replace":
         return same
     if how == "min":

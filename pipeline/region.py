@@ -8,6 +8,15 @@ ones (Ctrl-clicks) to the outside; points of other instances cost more to take, 
 instance held before its first click (a proposal) cost less, and where a detector gives per-point
 part probabilities their log-odds are added.
 
+Where the category has a store, the affinity is learned from it as well (pipeline.borders): the
+hand-made terms see the grooves of flush drawers and door edges, but 18% (StorageFurniture) and
+20% (Table) of the edges crossing a ground-truth instance border kept an affinity above 0.5 and
+joined the two sides, so at the finest level 34 of 86 StorageFurniture instances could not reach
+IoU 0.9 with any choice of atoms. A small classifier fit on the stored shapes' labeled edges gives
+P(same instance); the affinity is the hand one times it (multiplying beat replacing it and the
+minimum, leave-one-shape-out), and atoms split below LEARNED_CREASE instead of CREASE: crossing
+edges over 0.5 fell to 6% / 9%, unreachable instances to 22 of 86 / 70 of 148 (Table from 87).
+
 Which region? Without a detector nothing says how big a part is, so a size price `lam` per point
 is swept over a geometric grid: the cut of each `lam` is the best region of that price, and the
 regions are nested. The answer is the region that stays optimal over the widest range of prices
@@ -89,6 +98,7 @@ SPLIT_FREE = True  # points of an atom holding seeds of both signs are not tied 
 CG_STEPS = 60  # conjugate-gradient steps of the point-level walker (warm-started at the atom cut)
 RINGS = 6  # point-level refinement reaches this many kNN hops from the atom-level border
 CREASE = 0.05  # point edges below this affinity split a superpoint into atoms
+BORDERS_IN = "both"  # a learned affinity sets the cut's capacities and the atoms ("both") or the atoms only ("atoms")
 LEARNED_CREASE = 0.15  # ... with a learned border affinity (hand x P(same)): leave-one-out on fused Table, best reachable IoU 0.77 at 0.05, 0.81 at 0.15, 0.80 at 0.3
 MIN_ATOM = 5  # smaller pieces of a superpoint are specks, not atoms
 # Scans of more points than this get their region graph and levels on the superpoints' own voxel
@@ -112,6 +122,7 @@ class PointGraph:
     xyz: np.ndarray | None = None  # (N, 3) the scan's points (a sampled graph's), not copied
     tree: cKDTree | None = None  # over the sample's points
     crease: float = CREASE  # edges below this affinity split superpoints into atoms (LEARNED_CREASE: a learned affinity)
+    split: np.ndarray | None = None  # (E,) the affinity atoms split by, where it is not `affinity` (BORDERS_IN "atoms")
 
     @property
     def n(self) -> int:
@@ -148,7 +159,7 @@ def point_graph(scan: Scan, k: int = 10, max_points: int | None = None, borders:
         grid = voxel_sample(scan.xyz, max_points)
         sub = scan.subset(grid.idx)
         g = point_graph(sub, k, max_points=grid.idx.size, borders=borders)
-        return PointGraph(g.edges, g.affinity, g.degree, g.weights, grid.idx, sample_of_points(grid, scan.xyz), scan.xyz, cKDTree(sub.xyz), g.crease)
+        return PointGraph(g.edges, g.affinity, g.degree, g.weights, grid.idx, sample_of_points(grid, scan.xyz), scan.xyz, cKDTree(sub.xyz), g.crease, g.split)
     edges = knn_edges(scan.xyz, k)
     u, v = edges[:, 0], edges[:, 1]
     x, n = scan.xyz.astype(np.float64), scan.normal.astype(np.float64)
@@ -162,16 +173,20 @@ def point_graph(scan: Scan, k: int = 10, max_points: int | None = None, borders:
     color = COLOR * np.linalg.norm(scan.rgb[u].astype(np.float64) - scan.rgb[v], axis=1) / (255.0 * np.sqrt(3.0))
     gap = GAP * np.maximum(d / max(float(np.median(d)), 1e-12) - 1.0, 0.0)
     affinity = np.exp(-(bend + color + gap))
-    crease = CREASE
+    crease, split = CREASE, None
     if borders:
         from pipeline import borders as learned
 
-        affinity = learned.combine(affinity, learned.same_probability(borders, scan, edges))
+        combined = learned.combine(affinity, learned.same_probability(borders, scan, edges))
         crease = LEARNED_CREASE
+        if BORDERS_IN == "atoms":
+            split = combined
+        else:
+            affinity = combined
     degree = np.bincount(u, affinity, scan.n) + np.bincount(v, affinity, scan.n)
     n_ = scan.n
     weights = sparse.coo_matrix((np.r_[affinity, affinity], (np.r_[u, v], np.r_[v, u])), shape=(n_, n_)).tocsr()
-    return PointGraph(edges, affinity, degree, weights, crease=crease)
+    return PointGraph(edges, affinity, degree, weights, crease=crease, split=split)
 
 
 def atoms(graph: PointGraph, labels: np.ndarray, min_size: int = MIN_ATOM) -> np.ndarray:
@@ -180,7 +195,8 @@ def atoms(graph: PointGraph, labels: np.ndarray, min_size: int = MIN_ATOM) -> np
     under `min_size` points rejoin their superpoint's largest piece. So a cut can run through a
     superpoint that straddles a crease."""
     e = graph.edges
-    keep = (labels[e[:, 0]] == labels[e[:, 1]]) & (graph.affinity >= graph.crease)
+    split = graph.affinity if graph.split is None else graph.split
+    keep = (labels[e[:, 0]] == labels[e[:, 1]]) & (split >= graph.crease)
     n = graph.n
     adj = sparse.coo_matrix((np.ones(int(keep.sum())), (e[keep, 0], e[keep, 1])), shape=(n, n))
     comp = connected_components(adj, directed=False)[1].astype(np.int64)
@@ -652,10 +668,13 @@ class RegionCache:
         self._borders: str | None = None  # the category's learned border model (pipeline.borders)
         self._built_with: str | None = None
 
-    def set_borders(self, model: str | None) -> None:
-        """Use a learned border model (None: the hand-made affinity); the graph is rebuilt on next use."""
+    def set_borders(self, model: str | None, warm: tuple[Scan, list[Superpoints]] | None = None) -> None:
+        """Use a learned border model (None: the hand-made affinity); the graph is rebuilt on next
+        use, or now in a background thread for `warm` (scan, partitions)."""
         with self._lock:
             self._borders = model or None
+        if warm is not None:
+            threading.Thread(target=self.get, args=warm, name="region borders", daemon=True).start()
 
     def get(self, scan: Scan, partitions: list[Superpoints]) -> tuple[PointGraph, list[Level]]:
         with self._lock:

@@ -20,6 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--points", type=int, default=300_000, help="points per demo scan (default: %(default)s)")
     parser.add_argument("--graphs", default="full,sampled", help="full, sampled or both (default: %(default)s)")
     parser.add_argument("--shapes", type=int, default=len(SHAPES), help=f"the first this many of {len(SHAPES)} demo shapes")
+    parser.add_argument("--borders", action="store_true", help="a learned border model (pipeline.borders) fit on two other demo shapes of the category")
     parser.add_argument("--json", dest="json_path", default=None, help="also write the rows and totals to this file")
 
 
@@ -45,7 +46,13 @@ def run(args: argparse.Namespace) -> int:
                 levels = rg.compute_levels(scan, known={0.05: sp})
                 session = EditSession(scan, sp, parts=scan.parts)
                 session.set_levels(levels)
+                if args.borders:
+                    from pipeline.borders import fit
+
+                    session.set_borders(fit([generate(category, seed=seed + s, points=50_000) for s in (10, 11)]))
+                built = time.process_time()
                 session._regions.get(scan, levels)  # the graph is built before the clicks are timed
+                built = time.process_time() - built
                 cpu, click = [], session.region_click
 
                 def timed(*a, **kw):
@@ -58,10 +65,10 @@ def run(args: argparse.Namespace) -> int:
                 out = annotate_regions(session, gt_sem, gt_ins, edges)
                 row = {"shape": f"{category}_{seed}", "graph": graph, "clicks": out.clicks, "instances": int(gt_ins.max() + 1),
                        "iou1": round(float(np.mean(out.iou1)), 4), "final_iou": round(float(np.mean(out.final_iou)), 4),
-                       "click_cpu_ms": round(float(np.median(cpu)), 2)}
+                       "click_cpu_ms": round(float(np.median(cpu)), 2), "graph_cpu_s": round(built, 2)}
                 rows.append(row)
                 print(f"{row['shape']:20s} {graph:8s} {row['clicks']:4d} clicks / {row['instances']:3d} instances  IoU@1 {row['iou1']:.3f}"
-                      f"  final {row['final_iou']:.3f}  {row['click_cpu_ms']:.1f} ms cpu a click", flush=True)
+                      f"  final {row['final_iou']:.3f}  {row['click_cpu_ms']:.1f} ms cpu a click, graph+levels {built:.2f} s cpu", flush=True)
     finally:
         rg.SAMPLE_ABOVE = default
     totals = {}
