@@ -34,6 +34,9 @@ SHAPE_SAME = 2_000  # ... and as many inside one instance, at least this many
 ROUNDS = 60  # boosting rounds (150 rounds of 31 leaves: best reachable IoU on Table 0.813 against 0.801 at 50 x 15, at 3x the predict time)
 META_KEY = "borders"  # prompt.meta[META_KEY]: the model's text
 MIN_SHAPES = 1  # stored shapes needed before a border model is learned
+CONFIRMED_ONLY = False  # True: learn only from edges between points the user confirmed. Off: the confirmed
+# points of a pushed shape are mostly its labeled parts, so that kept no part-to-unlabeled border (a drawer
+# and its frame); simulated StorageFurniture stores held 21-48% confirmed points, 12-41% labeled
 LEARN = True  # False: prompts carry no border model (region clicks keep the hand-made affinity)
 _CACHE: OrderedDict = OrderedDict()  # per stored shape (by content): its sampled edge rows
 CACHE_SHAPES = 64
@@ -109,13 +112,13 @@ def edge_labels(sem: np.ndarray, ins: np.ndarray, edges: np.ndarray) -> np.ndarr
 def shape_rows(shape: Scan, edges: np.ndarray | None = None, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """A labeled shape's (features, labels) on a sample of its edges: its crossing edges (at most
     SHAPE_CROSS) and as many others (at least SHAPE_SAME), about balanced, so P(same) is not
-    swamped by the ~99.5% of edges inside instances; only edges between points the user
-    confirmed, where known."""
+    swamped by the ~99.5% of edges inside instances. Every edge counts, confirmed or not
+    (CONFIRMED_ONLY): a pushed shape is labeled as its user left it."""
     from pipeline.superpoints import knn_edges
 
     edges = knn_edges(shape.xyz, 10) if edges is None else edges
     y = edge_labels(shape.sem, shape.ins, edges)
-    confirmed = getattr(shape, "confirmed", None)
+    confirmed = getattr(shape, "confirmed", None) if CONFIRMED_ONLY else None
     ok = np.ones(len(edges), bool) if confirmed is None else (confirmed[edges[:, 0]] & confirmed[edges[:, 1]])
     rng = np.random.default_rng(seed)
     cross, same = np.flatnonzero(ok & (y == 1)), np.flatnonzero(ok & (y == 0))
@@ -179,13 +182,13 @@ def same_probability(text: str, scan: Scan, edges: np.ndarray) -> np.ndarray:
 
 
 COMBINE = "multiply"  # how the hand affinity and P(same) combine (combine)
-SHARPEN = 1.0  # P(same) is read as min(1, SHARPEN * P): above 1/SHARPEN an edge is not a border at all
+ODDS = 1.0  # P(same)'s odds are scaled by this (the fit is on about balanced edges; ~0.5% of a scan's edges cross a border)
 
 
 def combine(hand: np.ndarray, same: np.ndarray, how: str | None = None) -> np.ndarray:
     """The affinity a region click uses from the hand affinity and P(same instance)."""
     how = how or COMBINE
-    same = np.minimum(SHARPEN * same, 1.0)
+    same = ODDS * same / (ODDS * same + 1.0 - same)
     if how == "replace":
         return same
     if how == "min":
