@@ -182,7 +182,7 @@ def same_probability(text: str, scan: Scan, edges: np.ndarray) -> np.ndarray:
 
 
 COMBINE = "multiply"  # how the hand affinity and P(same) combine (combine)
-ODDS = 1.0  # P(same)'s odds are scaled by this (the fit is on about balanced edges; ~0.5% of a scan's edges cross a border)
+ODDS = 10.0  # P(same)'s odds are scaled by this: the fit is on about balanced edges (~0.5% of a scan's cross a border), and stored labels are noisy (replays of SF captures, models fit on a simulated store: 4+ stored 273 clicks at 1, 239 at 10, hand 253)
 
 
 def combine(hand: np.ndarray, same: np.ndarray, how: str | None = None) -> np.ndarray:
