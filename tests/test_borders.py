@@ -91,3 +91,15 @@ def test_the_prototype_tune_learns_borders_from_the_store(tmp_path):
     scan = generate("StorageFurniture", seed=1, points=2500)
     graph = rg.point_graph(scan, borders=model)
     assert graph.crease == rg.LEARNED_CREASE and (graph.affinity <= rg.point_graph(scan).affinity + 1e-12).all()
+
+
+def test_simulate_skip_leaves_out_the_first_shapes(tmp_path):
+    import json
+
+    from app.commands import simulate
+    from tests.test_simulate import _demo_args
+
+    out = tmp_path / "sim.json"
+    args = _demo_args(tmp_path, "--category", "Kettle", "--detector", "simulated", "--skip", "1", "--json", str(out))
+    assert simulate.run(args) == 0
+    assert [s["id"] for s in json.loads(out.read_text())["shapes"]] == ["Kettle_1"]
