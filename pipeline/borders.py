@@ -10,7 +10,14 @@ terms, plus multi-scale local shape around u and v: linearity / planarity / curv
 deviation from its neighbourhood's, the point's offset from its neighbourhood's centroid along its
 normal, v's height over u's tangent plane, all relative to the local spacing) and a small LightGBM
 classifier of "u and v carry different instances" fit on a balanced sample of the stored shapes'
-edges. A new scan's affinity is the hand affinity times P(same instance) (`combine`).
+edges. A new scan's affinity is the hand affinity times P(same instance), its odds scaled by ODDS
+(`combine`): the fit sees about balanced edges and stored labels are noisy (a simulated store's
+border edges lay on a ground-truth border for only 9-50% of them, within one hop for 16-76%).
+
+Measured (`partslip simulate --data ../shared/data/fused --orders 2`, clicks per instance with 4+
+shapes stored, hand -> learned): StorageFurniture shapes 9-16 (`--skip 8 --limit 8`, not tuned on)
+7.38 -> 5.15, Table shapes 1-8 7.56 -> 6.69. Fit on 8 stored shapes: ~7 s CPU; per scan: ~1.5 s
+CPU at 50k points (features and predict, once, with the region graph).
 
 The model is LightGBM's own text (`model_to_string`) in the prompt's meta: no file runs code.
 """
