@@ -39,7 +39,7 @@ if TYPE_CHECKING:
 
 SURE = 0.7  # prototype instance_score under which a proposed instance is left unlabeled
 FIRST_STORED = 1  # stored shapes a prototype prompt needs before Propose shows anything (2: measured a 3% margin only)
-CLICK_PROBABILITIES = False  # give region clicks the detector's per-point part probabilities
+PROBABILITIES_FROM = 4  # stored shapes of the category from which region clicks get the detector's per-point part probabilities
 
 
 def sure_instances(seg: Segmentation, least: float = SURE) -> Segmentation:
@@ -84,7 +84,7 @@ def presented(
     probabilities = None
     if calibrated(detector):
         seg = sure_instances(seg)
-        if CLICK_PROBABILITIES:
+        if stored_shapes(prompt) >= PROBABILITIES_FROM:
             from pipeline.region import prototype_probabilities
 
             probabilities = prototype_probabilities(prompt, scene.scan, scene.superpoints, parts)

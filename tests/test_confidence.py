@@ -41,7 +41,30 @@ def test_the_prototype_proposal_keeps_its_sure_instances_and_gives_no_probabilit
     monkeypatch.setattr(scene_mod, "propose", lambda scene, parts, detector, prompt: ("boxes", _seg([0.9, 0.5, 0.75])))
     boxes, seg, probabilities = confidence.presented(None, ["door", "handle"], PrototypeDetector(), _prompt(2))
     assert boxes == "boxes" and seg.instances == 2 and (seg.ins[2:5] == -1).all()
-    assert probabilities is None  # region clicks run on geometry and the proposal alone
+    assert probabilities is None  # under PROBABILITIES_FROM stored shapes: geometry and the proposal alone
+
+
+class _Scene:
+    scan, superpoints = "scan", "superpoints"
+
+
+def test_region_clicks_get_the_detectors_probabilities_once_the_store_holds_enough_shapes(monkeypatch):
+    """From PROBABILITIES_FROM (4) stored shapes on, the prototype's per-point part
+    probabilities go to the region clicks (they cost clicks with 1-3 stored, and saved them
+    with 4+ on held-out StorageFurniture and Bottle shapes); below, none."""
+    import pipeline.region as region
+
+    seen = []
+    monkeypatch.setattr(scene_mod, "propose", lambda scene, parts, detector, prompt: ("boxes", _seg([0.9, 0.5, 0.75])))
+    probs = np.full((8, 2), 0.5, np.float32)
+    monkeypatch.setattr(region, "prototype_probabilities", lambda prompt, scan, sp, parts: seen.append((prompt, scan, sp)) or probs)
+    for shapes in range(1, 7):
+        _, seg, got = confidence.presented(_Scene(), ["door", "handle"], PrototypeDetector(), _prompt(shapes))
+        assert seg.instances == 2  # the sure instances either way
+        assert (got is probs) == (shapes >= 4), shapes
+    assert len(seen) == 3 and seen[0][1:] == ("scan", "superpoints")
+    _, _, got = confidence.presented(_Scene(), ["door", "handle"], SimulatedDetector(SimulatedSettings()), _prompt(6))
+    assert got is None  # only the prototype's probabilities are measured
 
 
 def test_other_detectors_scores_are_not_judged_on_the_prototypes_scale(monkeypatch):
