@@ -1,24 +1,30 @@
 """What Propose hands the user to start from: only what the detector is sure of.
 
 A proposal is worth showing only where fixing it costs fewer clicks than labeling from nothing.
-Measured on replays of `partslip simulate --limit 8 --orders 2` start states (StorageFurniture,
-Oven, Bottle, Refrigerator, Table: each labeling's starting state replayed through
-app.annotator under each rule, so shapes and stores are the same; clicks per part instance,
-mean of the five; from nothing on the same labelings: 5.85):
+Measured by replaying recorded starting states through app.annotator under each rule (same
+shapes, same stores; clicks per part instance). Two sets of replays:
 
-- the prototype's per-point part probabilities in the region click cost clicks in every
-  category: 6.45 with them, 5.74 without (Oven 4.64 -> 3.69, Refrigerator 9.15 -> 7.83). Where
-  the detector is wrong its log-odds (down to -6.9) price a true part out of a click's region.
-  Mixing them half with uniform, or keeping them only inside sure instances, did not help
-  (measured on four of the five);
-- proposed instances the detector scores under SURE are mostly wrong (Oven: 88-91% of those
-  scoring 0.6-0.8 match no part with IoU 0.5) and cost a Remove click or a fresh start each;
-  dropping them: 5.74 -> 5.60 (thresholds 0.6 / 0.7 / 0.8: 5.67 / 5.60 / 5.69);
-- a prompt tuned on one shape proposed a little worse than nothing in four of the five
-  categories (all five: 201 clicks for 44 instances against 195 from nothing; Table alone the
-  other way). A 3% margin on 44 instances is within noise, and a user who pushed one shape
-  expects a proposal from it (issue 11's 1-shot target), so FIRST_STORED is 1 (no gate); 2
-  makes Propose wait for a second stored shape.
+- `simulate --limit 8 --orders 2`, all five large categories (stores of 1-7 shapes; mean of the
+  five, from nothing 5.85): the prototype's per-point part probabilities in region clicks cost
+  clicks (6.45 with them, 5.74 without): where the detector is wrong its log-odds (down to -6.9)
+  price a true part out of a click's region. Proposed instances scored under SURE are mostly
+  wrong (Oven: 88-91% of those at 0.6-0.8 match no part with IoU 0.5); dropping them 5.74 ->
+  5.60 (SURE 0.6 / 0.7 / 0.8: 5.67 / 5.60 / 5.69).
+- whole categories, `--orders 2` (stores up to 23 shapes), tuned on the labelings of the first 8
+  files' shapes, judged on the others. With 1-3 stored the probabilities still cost clicks
+  (tune: StorageFurniture +0.23, Bottle +3.3 per instance); with 4+ stored they save them on the
+  held-out shapes, StorageFurniture 6.67 -> 6.19 (96 instances; 90% bootstrap interval of the
+  change -0.95..-0.09) and Bottle 2.69 -> 2.44 (16), Table @TABLE@, and on the tuning shapes
+  StorageFurniture 4-7 stored 5.13 -> 5.00 (31), though its tuning labelings at 16+ stored lost
+  (6.88 -> 7.75, 16; all tuning 4+: 5.96 -> 6.18, 51). So PROBABILITIES_FROM = 4 (the last
+  session's full run, with them off, had lost StorageFurniture 6.01 -> 6.78 at 8-15 stored).
+  SURE stays 0.7: showing more (0.5, 0.6) cost StorageFurniture about +0.3 clicks per instance
+  on both halves; 0.8 moved clicks by under 0.1 without the probabilities and, with them, in
+  no direction both halves agree on (tuning 5.88, held-out 6.35 against 6.18 / 6.19 at 0.7).
+
+A prompt tuned on one shape proposed about as well as nothing (201 clicks for 44 instances
+against 195), and a user who pushed one shape expects a proposal from it (issue 11's 1-shot
+target), so FIRST_STORED is 1 (no gate); 2 makes Propose wait for a second stored shape.
 
 Only the prototype's scores are calibrated here, so other detectors' proposals pass unchanged.
 """
