@@ -10,17 +10,21 @@ shapes, same stores; clicks per part instance). Two sets of replays:
   price a true part out of a click's region. Proposed instances scored under SURE are mostly
   wrong (Oven: 88-91% of those at 0.6-0.8 match no part with IoU 0.5); dropping them 5.74 ->
   5.60 (SURE 0.6 / 0.7 / 0.8: 5.67 / 5.60 / 5.69).
-- whole categories, `--orders 2` (stores up to 23 shapes), tuned on the labelings of the first 8
-  files' shapes, judged on the others. With 1-3 stored the probabilities still cost clicks
-  (tune: StorageFurniture +0.23, Bottle +3.3 per instance); with 4+ stored they save them on the
-  held-out shapes, StorageFurniture 6.67 -> 6.19 (96 instances; 90% bootstrap interval of the
-  change -0.95..-0.09) and Bottle 2.69 -> 2.44 (16), Table @TABLE@, and on the tuning shapes
-  StorageFurniture 4-7 stored 5.13 -> 5.00 (31), though its tuning labelings at 16+ stored lost
-  (6.88 -> 7.75, 16; all tuning 4+: 5.96 -> 6.18, 51). So PROBABILITIES_FROM = 4 (the last
-  session's full run, with them off, had lost StorageFurniture 6.01 -> 6.78 at 8-15 stored).
-  SURE stays 0.7: showing more (0.5, 0.6) cost StorageFurniture about +0.3 clicks per instance
-  on both halves; 0.8 moved clicks by under 0.1 without the probabilities and, with them, in
-  no direction both halves agree on (tuning 5.88, held-out 6.35 against 6.18 / 6.19 at 0.7).
+- whole categories, `--orders 2` (stores up to 23 shapes; StorageFurniture, Bottle, Table),
+  tuned on the labelings of the first 8 files' shapes, judged on the others; clicks per
+  instance with 4+ stored, mean of the three, tuning / held-out: probabilities off 6.02 /
+  6.56, on from 4 stored 6.35 / 6.36, on from 8 stored 6.12 / 6.37. They cost clicks with 1-7
+  stored (Table 4-7: 7.19 -> 7.96 tuning, 57 instances; Bottle 1-3: 1.17 -> 4.50) and saved
+  them where the detector had seen 8+ shapes: StorageFurniture 8-15 held-out 5.98 -> 5.23 (48
+  instances); elsewhere at 8+ mixed: StorageFurniture 16+ held-out even (6.98, 43), its tuning
+  labelings at 16+ lost (6.88 -> 7.75, 16), Bottle and Table 8-15 +0.14 / +0.08. So PROBABILITIES_FROM = 8: better than from 4 on the tuning half and as good held out;
+  off was 0.1 better on the tuning half (whose 8+ labelings are few: 22 instances) and 0.2
+  worse held out; the last session's full run, with them off, had lost StorageFurniture 6.01
+  -> 6.78 at 8-15 stored. SURE stays 0.7: showing more (0.5, 0.6) cost StorageFurniture about
+  +0.3 clicks per instance on both halves; 0.8 moved clicks by under 0.1 without the
+  probabilities and, with them, in no direction both halves agree on. A lower SURE for small
+  instances (under 1% of the points: 0.6; handles score low under the size prior) lost
+  held-out StorageFurniture 6.67 -> 7.08.
 
 A prompt tuned on one shape proposed about as well as nothing (201 clicks for 44 instances
 against 195), and a user who pushed one shape expects a proposal from it (issue 11's 1-shot
@@ -45,7 +49,7 @@ if TYPE_CHECKING:
 
 SURE = 0.7  # prototype instance_score under which a proposed instance is left unlabeled
 FIRST_STORED = 1  # stored shapes a prototype prompt needs before Propose shows anything (2: measured a 3% margin only)
-PROBABILITIES_FROM = 4  # stored shapes of the category from which region clicks get the detector's per-point part probabilities
+PROBABILITIES_FROM = 8  # stored shapes of the category from which region clicks get the detector's per-point part probabilities
 
 
 def sure_instances(seg: Segmentation, least: float = SURE) -> Segmentation:

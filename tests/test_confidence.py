@@ -49,20 +49,20 @@ class _Scene:
 
 
 def test_region_clicks_get_the_detectors_probabilities_once_the_store_holds_enough_shapes(monkeypatch):
-    """From PROBABILITIES_FROM (4) stored shapes on, the prototype's per-point part
-    probabilities go to the region clicks (they cost clicks with 1-3 stored, and saved them
-    with 4+ on held-out StorageFurniture and Bottle shapes); below, none."""
+    """From PROBABILITIES_FROM (8) stored shapes on, the prototype's per-point part
+    probabilities go to the region clicks (they saved clicks there on held-out StorageFurniture
+    shapes, and cost them with 1-7 stored); below, none."""
     import pipeline.region as region
 
     seen = []
     monkeypatch.setattr(scene_mod, "propose", lambda scene, parts, detector, prompt: ("boxes", _seg([0.9, 0.5, 0.75])))
     probs = np.full((8, 2), 0.5, np.float32)
     monkeypatch.setattr(region, "prototype_probabilities", lambda prompt, scan, sp, parts: seen.append((prompt, scan, sp)) or probs)
-    for shapes in range(1, 7):
+    for shapes in range(1, 12):
         _, seg, got = confidence.presented(_Scene(), ["door", "handle"], PrototypeDetector(), _prompt(shapes))
         assert seg.instances == 2  # the sure instances either way
-        assert (got is probs) == (shapes >= 4), shapes
-    assert len(seen) == 3 and seen[0][1:] == ("scan", "superpoints")
+        assert (got is probs) == (shapes >= 8), shapes
+    assert len(seen) == 4 and seen[0][1:] == ("scan", "superpoints")
     _, _, got = confidence.presented(_Scene(), ["door", "handle"], SimulatedDetector(SimulatedSettings()), _prompt(6))
     assert got is None  # only the prototype's probabilities are measured
 
