@@ -24,7 +24,9 @@ shapes, same stores; clicks per part instance). Two sets of replays:
   +0.3 clicks per instance on both halves; 0.8 moved clicks by under 0.1 without the
   probabilities and, with them, in no direction both halves agree on. A lower SURE for small
   instances (under 1% of the points: 0.6; handles score low under the size prior) lost
-  held-out StorageFurniture 6.67 -> 7.08.
+  held-out StorageFurniture 6.67 -> 7.08. Real `simulate --orders 1` runs (file order, whole
+  category), 4+ stored, main -> from 8: StorageFurniture 6.45 -> 5.91 (held-out shapes 6.79 ->
+  6.04, 53 instances), Bottle 3.69 -> 3.00 (held-out 2.78 -> 1.78, 9).
 
 A prompt tuned on one shape proposed about as well as nothing (201 clicks for 44 instances
 against 195), and a user who pushed one shape expects a proposal from it (issue 11's 1-shot
