@@ -1,24 +1,36 @@
 """What Propose hands the user to start from: only what the detector is sure of.
 
 A proposal is worth showing only where fixing it costs fewer clicks than labeling from nothing.
-Measured on replays of `partslip simulate --limit 8 --orders 2` start states (StorageFurniture,
-Oven, Bottle, Refrigerator, Table: each labeling's starting state replayed through
-app.annotator under each rule, so shapes and stores are the same; clicks per part instance,
-mean of the five; from nothing on the same labelings: 5.85):
+Measured by replaying recorded starting states through app.annotator under each rule (same
+shapes, same stores; clicks per part instance). Two sets of replays:
 
-- the prototype's per-point part probabilities in the region click cost clicks in every
-  category: 6.45 with them, 5.74 without (Oven 4.64 -> 3.69, Refrigerator 9.15 -> 7.83). Where
-  the detector is wrong its log-odds (down to -6.9) price a true part out of a click's region.
-  Mixing them half with uniform, or keeping them only inside sure instances, did not help
-  (measured on four of the five);
-- proposed instances the detector scores under SURE are mostly wrong (Oven: 88-91% of those
-  scoring 0.6-0.8 match no part with IoU 0.5) and cost a Remove click or a fresh start each;
-  dropping them: 5.74 -> 5.60 (thresholds 0.6 / 0.7 / 0.8: 5.67 / 5.60 / 5.69);
-- a prompt tuned on one shape proposed a little worse than nothing in four of the five
-  categories (all five: 201 clicks for 44 instances against 195 from nothing; Table alone the
-  other way). A 3% margin on 44 instances is within noise, and a user who pushed one shape
-  expects a proposal from it (issue 11's 1-shot target), so FIRST_STORED is 1 (no gate); 2
-  makes Propose wait for a second stored shape.
+- `simulate --limit 8 --orders 2`, all five large categories (stores of 1-7 shapes; mean of the
+  five, from nothing 5.85): the prototype's per-point part probabilities in region clicks cost
+  clicks (6.45 with them, 5.74 without): where the detector is wrong its log-odds (down to -6.9)
+  price a true part out of a click's region. Proposed instances scored under SURE are mostly
+  wrong (Oven: 88-91% of those at 0.6-0.8 match no part with IoU 0.5); dropping them 5.74 ->
+  5.60 (SURE 0.6 / 0.7 / 0.8: 5.67 / 5.60 / 5.69).
+- whole categories, `--orders 2` (stores up to 23 shapes; StorageFurniture, Bottle, Table),
+  tuned on the labelings of the first 8 files' shapes, judged on the others; clicks per
+  instance with 4+ stored, mean of the three, tuning / held-out: probabilities off 6.02 /
+  6.56, on from 4 stored 6.35 / 6.36, on from 8 stored 6.12 / 6.37. They cost clicks with 1-7
+  stored (Table 4-7: 7.19 -> 7.96 tuning, 57 instances; Bottle 1-3: 1.17 -> 4.50) and saved
+  them where the detector had seen 8+ shapes: StorageFurniture 8-15 held-out 5.98 -> 5.23 (48
+  instances); elsewhere at 8+ mixed: StorageFurniture 16+ held-out even (6.98, 43), its tuning
+  labelings at 16+ lost (6.88 -> 7.75, 16), Bottle and Table 8-15 +0.14 / +0.08. So PROBABILITIES_FROM = 8: better than from 4 on the tuning half and as good held out;
+  off was 0.1 better on the tuning half (whose 8+ labelings are few: 22 instances) and 0.2
+  worse held out; the last session's full run, with them off, had lost StorageFurniture 6.01
+  -> 6.78 at 8-15 stored. SURE stays 0.7: showing more (0.5, 0.6) cost StorageFurniture about
+  +0.3 clicks per instance on both halves; 0.8 moved clicks by under 0.1 without the
+  probabilities and, with them, in no direction both halves agree on. A lower SURE for small
+  instances (under 1% of the points: 0.6; handles score low under the size prior) lost
+  held-out StorageFurniture 6.67 -> 7.08. Real `simulate --orders 1` runs (file order, whole
+  category), 4+ stored, main -> from 8: StorageFurniture 6.45 -> 5.91 (held-out shapes 6.79 ->
+  6.04, 53 instances), Bottle 3.69 -> 3.00 (held-out 2.78 -> 1.78, 9).
+
+A prompt tuned on one shape proposed about as well as nothing (201 clicks for 44 instances
+against 195), and a user who pushed one shape expects a proposal from it (issue 11's 1-shot
+target), so FIRST_STORED is 1 (no gate); 2 makes Propose wait for a second stored shape.
 
 Only the prototype's scores are calibrated here, so other detectors' proposals pass unchanged.
 """
@@ -39,7 +51,7 @@ if TYPE_CHECKING:
 
 SURE = 0.7  # prototype instance_score under which a proposed instance is left unlabeled
 FIRST_STORED = 1  # stored shapes a prototype prompt needs before Propose shows anything (2: measured a 3% margin only)
-CLICK_PROBABILITIES = False  # give region clicks the detector's per-point part probabilities
+PROBABILITIES_FROM = 8  # stored shapes of the category from which region clicks get the detector's per-point part probabilities
 
 
 def sure_instances(seg: Segmentation, least: float = SURE) -> Segmentation:
@@ -84,7 +96,7 @@ def presented(
     probabilities = None
     if calibrated(detector):
         seg = sure_instances(seg)
-        if CLICK_PROBABILITIES:
+        if stored_shapes(prompt) >= PROBABILITIES_FROM:
             from pipeline.region import prototype_probabilities
 
             probabilities = prototype_probabilities(prompt, scene.scan, scene.superpoints, parts)
