@@ -132,7 +132,18 @@ def shape_rows(shape: Scan, edges: np.ndarray | None = None, seed: int = 0) -> t
     cross = rng.permutation(cross)[:SHAPE_CROSS]
     same = rng.permutation(same)[: max(len(cross), SHAPE_SAME)]
     pick = np.sort(np.r_[cross, same])
-    return edge_features(shape, edges[pick]), y[pick]
+    return edge_features(shape, edges[pick], kept_context(shape)), y[pick]
+
+
+def kept_context(shape: Scan) -> tuple[np.ndarray, float] | None:
+    """The shape's per-point context as the store kept it (`StoredScan.variants`, written by
+    `prototype.variant_arrays` at push time or by the worker's backfill), or None when absent or
+    not of this shape (then `edge_features` computes it: about 1 s CPU per 50k-point shape)."""
+    kept = getattr(shape, "variants", None) or {}
+    context, spacing = kept.get("border_context"), kept.get("border_spacing")
+    if context is None or spacing is None or context.shape != (shape.n, 6 * len(SCALES)) or context.dtype != np.float32:
+        return None
+    return context, float(spacing[0])
 
 
 def cached_rows(shape: Scan) -> tuple[np.ndarray, np.ndarray]:

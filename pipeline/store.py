@@ -283,12 +283,17 @@ def _read_variants(path: Path, n: int) -> dict[str, np.ndarray] | None:
         if normal.shape != (n, 3) or normal.dtype != np.float32 or not np.isfinite(normal).all():
             return None
         out = {"normal0": normal}
+        context, spacing = z.pop("border_context", None), z.pop("border_spacing", None)
+        if context is not None:  # the border model's per-point context (pipeline.borders.kept_context checks it)
+            if context.ndim != 2 or len(context) != n or not np.isfinite(context).all() or spacing is None or spacing.shape != (1,):
+                return None
+            out["border_context"], out["border_spacing"] = context, spacing
         for i in range((len(z) - 1) // 2):  # normal0, then labels{i} and edges{i} per variant
             sp = _checked_superpoints(z[f"labels{i}"], z[f"edges{i}"], len(z[f"labels{i}"]))
             if sp is None:
                 return None
             out[f"labels{i}"], out[f"edges{i}"] = sp.labels, sp.edges
-        return out if len(out) == len(z) else None
+        return out if len(out) == len(z) + (2 if context is not None else 0) else None
     except (PartslipError, KeyError, ValueError, TypeError, AttributeError):
         return None
 

@@ -3,6 +3,8 @@ affinity cannot see, learned from a labeled copy, and the model's way through th
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from app.editing import EditSession
@@ -91,6 +93,25 @@ def test_the_prototype_tune_learns_borders_from_the_store(tmp_path):
     scan = generate("StorageFurniture", seed=1, points=2500)
     graph = rg.point_graph(scan, borders=model)
     assert graph.crease == rg.LEARNED_CREASE and (graph.affinity <= rg.point_graph(scan).affinity + 1e-12).all()
+
+
+def test_a_stored_shape_keeps_its_border_context_so_a_cold_tune_does_not_compute_it(tmp_path, monkeypatch):
+    """The push keeps each shape's per-point context beside its input variants; the border rows of
+    the shape loaded back equal those computed from scratch, without point_context at tune time."""
+    from pipeline.demo import generate
+    from pipeline.store import Store
+
+    shape = generate("StorageFurniture", seed=0, points=2500)
+    store = Store(tmp_path)
+    sid = store.push(shape, "StorageFurniture", source="c0")
+    loaded = store.load_shape(sid)
+    bare = dataclasses.replace(loaded, variants=None)
+    assert borders.kept_context(bare) is None
+    fresh = borders.shape_rows(bare)  # the context computed here
+    assert borders.kept_context(loaded) is not None
+    monkeypatch.setattr(borders, "point_context", lambda *a, **k: (_ for _ in ()).throw(AssertionError("context computed at tune time")))
+    kept = borders.shape_rows(loaded)
+    assert np.array_equal(kept[0], fresh[0]) and np.array_equal(kept[1], fresh[1])
 
 
 def test_simulate_skip_leaves_out_the_first_shapes(tmp_path):

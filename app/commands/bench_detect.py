@@ -126,6 +126,7 @@ def tune_from_store(shapes, category: str, parts, detector, cache) -> dict:
     import json
     import tempfile
 
+    from pipeline import borders
     from pipeline.store import Store
 
     with tempfile.TemporaryDirectory() as folder:
@@ -134,6 +135,7 @@ def tune_from_store(shapes, category: str, parts, detector, cache) -> dict:
             push, push_cpu, ids = clock(lambda: [store.push(s, category, source=f"bench:{i}") for i, s in enumerate(shapes)])
             if cache is not None:
                 cache.clear()
+            borders._CACHE.clear()  # a fresh worker has no border rows in memory: the store's kept context serves
             tune, tune_cpu, _ = clock(lambda: detector.tune([store.load_shape(i) for i in ids], parts))
     return {"push": {"wall_s": round(push, 3), "cpu_s": round(push_cpu, 3)}, "tune": {"wall_s": round(tune, 3), "cpu_s": round(tune_cpu, 3)}}
 

@@ -161,11 +161,12 @@ def variant_recipe() -> str:
     import inspect
     import json
 
+    from pipeline import borders
     from pipeline import scan as S
 
     normals = {k: v.default for k, v in inspect.signature(S.estimate_normals).parameters.items() if v.default is not inspect.Parameter.empty}
     return json.dumps({"version": VARIANTS_VERSION, "points": VARIANT_POINTS, "seed": VARIANT_SEED, "normals": normals,
-                       "knn_normals_max": S.KNN_NORMALS_MAX}, sort_keys=True)
+                       "knn_normals_max": S.KNN_NORMALS_MAX, "border_scales": list(borders.SCALES)}, sort_keys=True)
 
 
 def variant_arrays(shape: Scan) -> dict[str, np.ndarray]:
@@ -173,12 +174,18 @@ def variant_arrays(shape: Scan) -> dict[str, np.ndarray]:
     its points (`pipeline.store`, `StoredScan.variants`): the estimated normals (normal0) and each
     variant's superpoints (labels{i}, edges{i}). Cutting them was 2 of every stored shape's 3
     superpoint cuts at each cold tune (`bench detect`, 16 StorageFurniture shapes from a store:
-    37.8 s CPU before, 9.1 s with them kept)."""
+    37.8 s CPU before, 9.1 s with them kept). Also the shape's per-point border context
+    (`pipeline.borders.point_context`: context, spacing), which the border model's fit would
+    otherwise compute again for every stored shape at each cold tune (about 1 s CPU a shape)."""
+    from pipeline import borders
+
     variants = input_variants(shape)
     out = {"normal0": np.asarray(variants[0].normal, np.float32)}
     for i, v in enumerate(variants):
         sp = compute_superpoints(v)
         out[f"labels{i}"], out[f"edges{i}"] = np.asarray(sp.labels, np.int32), np.asarray(sp.edges, np.int32).reshape(-1, 2)
+    context, spacing = borders.point_context(shape.xyz, shape.normal)
+    out["border_context"], out["border_spacing"] = np.asarray(context, np.float32), np.array([spacing], np.float64)
     return out
 
 
