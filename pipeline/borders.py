@@ -33,8 +33,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pipeline.scan import Scan
+from pipeline.superpoints import KNN_WORKERS, knn_edges
 
 SCALES = (10, 30)  # neighbourhood sizes (kNN) of the local shape features
+PER_SCALE = 6  # point_context's columns per scale
 EDGE_ROWS = 300_000  # at most this many sampled edges over the stored shapes
 SHAPE_CROSS = 20_000  # per stored shape: at most this many edges crossing an instance border
 SHAPE_SAME = 2_000  # ... and as many inside one instance, at least this many
@@ -57,7 +59,7 @@ def point_context(xyz: np.ndarray, normal: np.ndarray, scales: Sequence[int] = S
     x = xyz.astype(np.float64)
     n = normal.astype(np.float64)
     kmax = min(max(scales), len(x) - 1)
-    dist, nbr = cKDTree(x).query(x, k=kmax + 1, workers=2)
+    dist, nbr = cKDTree(x).query(x, k=kmax + 1, workers=KNN_WORKERS)
     spacing = float(np.median(dist[:, 1])) if len(x) > 1 else 1.0
     spacing = max(spacing, 1e-12)
     cols = []
@@ -121,8 +123,6 @@ def shape_rows(shape: Scan, edges: np.ndarray | None = None, seed: int = 0) -> t
     SHAPE_CROSS) and as many others (at least SHAPE_SAME), about balanced, so P(same) is not
     swamped by the ~99.5% of edges inside instances. Every edge counts, confirmed or not
     (CONFIRMED_ONLY): a pushed shape is labeled as its user left it."""
-    from pipeline.superpoints import knn_edges
-
     edges = knn_edges(shape.xyz, 10) if edges is None else edges
     y = edge_labels(shape.sem, shape.ins, edges)
     confirmed = getattr(shape, "confirmed", None) if CONFIRMED_ONLY else None
@@ -141,7 +141,7 @@ def kept_context(shape: Scan) -> tuple[np.ndarray, float] | None:
     not of this shape (then `edge_features` computes it: about 1 s CPU per 50k-point shape)."""
     kept = getattr(shape, "variants", None) or {}
     context, spacing = kept.get("border_context"), kept.get("border_spacing")
-    if context is None or spacing is None or context.shape != (shape.n, 6 * len(SCALES)) or context.dtype != np.float32:
+    if context is None or spacing is None or context.shape != (shape.n, PER_SCALE * len(SCALES)) or context.dtype != np.float32:
         return None
     return context, float(spacing[0])
 
