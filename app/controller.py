@@ -37,7 +37,9 @@ import numpy as np
 from app.editing import EditSession, SessionRegistry
 from app.picking import point_spacing
 from app.state import ClientView, ScanInfo
+from app.exporting import ExportActions
 from app.orienting import OrientActions
+from app.queueing import QueueActions
 from app.reviewing import ReviewActions
 from app.tools import ToolActions
 from pipeline.apart import superpoints_apart
@@ -51,7 +53,7 @@ UPLOAD_LIMIT_BYTES = 200 * 1024 * 1024
 DEFAULT_REG = 0.05
 
 
-class Controller(ToolActions, ReviewActions, OrientActions):
+class Controller(ToolActions, ReviewActions, OrientActions, QueueActions, ExportActions):
     """Sessions, scans, store, detector and the actions over one project folder."""
 
     def __init__(self, project_dir: str | Path, detector: str | None = None, upload_limit: int = UPLOAD_LIMIT_BYTES) -> None:
@@ -314,79 +316,6 @@ class Controller(ToolActions, ReviewActions, OrientActions):
         self.emit_all("scans")
         self.emit_all("store")
         return shape_id
-
-    # ------------------------------------------------------------ actions: the review queue (pipeline.review_queue)
-    def queue_rows(self, order: str = "confidence") -> list:
-        from pipeline.review_queue import queue
-
-        return queue(self.project.folder, order, store=self._store())
-
-    def queue_next(self, view: ClientView, order: str = "confidence") -> str:
-        """Open the next scan to review with its prediction as the proposal (one undo step)."""
-        from pipeline.predictions import read_prediction, to_segmentation
-
-        rows = [r for r in self.queue_rows(order) if r.status in ("predicted", "stale", "in review") and r.scan != view.key]
-        rows = [r for r in rows if r.status != "in review"] or rows  # ones nobody opened yet first
-        if not rows:
-            raise ScanError("the review queue is empty: `partslip label --project DIR` proposes the project's scans")
-        key = rows[0].scan
-        prediction = read_prediction(self.project.folder, key)
-        self.load(view, key)
-        if prediction.category:
-            view.category = prediction.category
-        session = self.registry.get(key)  # the shared session (waits for the scan's superpoints)
-        session.set_segmentation(to_segmentation(prediction), name="queue")
-        self._store().set_prediction_status(key, "in review")
-        view.emit("scans")  # the scan list shows the opened scan
-        self.emit_all("queue")
-        return key
-
-    def accept(self, view: ClientView) -> object:
-        """Push the scan as it is (the prediction, or what the user made of it)."""
-        shape_id = self.push(view)
-        self.emit_all("queue")
-        return shape_id
-
-    def export(self, out_dir: Path, keys: list[str]) -> list[Path]:
-        """Write label.npy, PLY and label JSON (original coordinates) plus the COCO boxes and the
-        view images they refer to, for each scan with its current working labels; every file written."""
-        from pipeline.boxes import write_coco
-        from pipeline.export import export_all
-
-        written: list[Path] = []
-        for key in keys:
-            scan = self.registry.get(key).labeled_scan()
-            stem = Path(key).stem
-            written += export_all(scan, out_dir / stem)
-            boxes = write_coco(scan, self.scene_for(key).views, out_dir, stem=stem)
-            written += [out_dir / image["file_name"] for image in json.loads(boxes.read_text())["images"]]
-            written.append(boxes)
-        return written
-
-    def download(self, keys: list[str], fmt: str, zip_name: str | None = None) -> tuple[str, bytes, int]:
-        """The working labels of `keys` in `fmt` (pipeline.export.FORMATS) as one file for the
-        browser: (file name, bytes, files inside). One file stays itself; more become a zip."""
-        import io
-        import tempfile
-        import zipfile
-
-        from pipeline.export import export_scan
-
-        if not keys:
-            raise ScanError("no scan loaded: pick a scan first, then Download")
-        suffix = {"label.npy": "_label.npy", "ply": ".ply", "json": "_labels.json", "npz": ".npz"}[fmt]
-        with tempfile.TemporaryDirectory() as tmp:
-            files: list[Path] = []
-            for key in keys:
-                files += export_scan(self.registry.get(key).labeled_scan(), Path(tmp) / (Path(key).stem + suffix), fmt)
-            if len(files) == 1 and zip_name is None:
-                return files[0].name, files[0].read_bytes(), 1
-            buffer = io.BytesIO()
-            with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as z:
-                for f in files:
-                    z.write(f, f.name)
-            name = zip_name or f"{Path(keys[0]).stem}_{fmt.replace('.', '_')}.zip"
-            return name, buffer.getvalue(), len(files)
 
 
 def _timestamp(iso: str) -> float:
