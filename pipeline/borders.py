@@ -20,6 +20,29 @@ shapes stored, hand -> learned): StorageFurniture shapes 9-16 (`--skip 8 --limit
 CPU at 50k points (features and predict, once, with the region graph).
 
 The model is LightGBM's own text (`model_to_string`) in the prompt's meta: no file runs code.
+
+Cleaner labels from the store were measured and not kept (h12b). On a simulated StorageFurniture store
+(first 8 shapes, one order, stops at IoU 0.9), replays of the 4+ stored start states (39 instances):
+store labels 239 clicks, the *same* 7 stored shapes with ground-truth labels 232, ground truth of the
+next 7 shapes in file order 204. So the old "ground-truth-trained 200" came mostly from which shapes
+it was trained on, not from clean labels: a perfect store of these shapes is worth 7 clicks here.
+Offline (fit on the 8 stored shapes, scored on the 16 other SF shapes' ground truth: edge AUC /
+instances whose best reachable IoU < 0.9): store labels 0.944 / 19 of 53, ground truth 0.958 / 16.
+Stored border edges on a ground-truth border: 39% overall, 83% between two labeled instances (11% of
+them), most of the rest 1-3 kNN hops off it. Trust weights tried, none better offline than store
+labels (AUC / <0.9): same edges within 2 hops of a stored border dropped 0.942 / 19; border edges
+weighted 1 - hand affinity 0.942 / 20, or kept below hand affinity 0.2 (57% on a true border)
+0.930 / 21; part-to-part borders x3 0.945 / 19; a first 20-round fit re-weighing labels it finds
+implausible 0.945 / 18, but in replays 276 clicks against 239.
+Why Oven and Refrigerator do not gain (ground-truth-trained, leave-one-out on 7 following shapes,
+first 10 shapes; crossing edges left joined / inside edges cut, hand -> learned): Oven 3.9% -> 2.7% /
+4.4% -> 8.1%, Refrigerator 13.9% -> 12.6% / 3.0% -> 6.0%, StorageFurniture 11.8% -> 4.1% / 6.9% ->
+12.2%. Everywhere the model about doubles the cuts inside instances; only on StorageFurniture does it
+also close most joined borders. Oven's doors meet the body at sharp concave creases the hand affinity
+already cuts (few leaks to close); Refrigerator's leaking borders the model does not find either.
+Replays (4+ stored start states, hand -> a model trained on 7 other shapes' ground truth): Oven 154
+-> 162 clicks (55 instances): even a clean model costs clicks there; Refrigerator 168 -> 160 (21
+instances): a few, so a cleaner or larger store might still gain there.
 """
 
 from __future__ import annotations
