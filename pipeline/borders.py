@@ -59,6 +59,7 @@ from pipeline.scan import Scan
 from pipeline.superpoints import KNN_WORKERS, knn_edges
 
 SCALES = (10, 30)  # neighbourhood sizes (kNN) of the local shape features
+KNN = 10  # the point graph's neighbours (pipeline.region.point_graph's k): the edges a model learns on
 PER_SCALE = 6  # point_context's columns per scale
 EDGE_ROWS = 300_000  # at most this many sampled edges over the stored shapes
 SHAPE_CROSS = 20_000  # per stored shape: at most this many edges crossing an instance border
@@ -146,7 +147,8 @@ def shape_rows(shape: Scan, edges: np.ndarray | None = None, seed: int = 0) -> t
     SHAPE_CROSS) and as many others (at least SHAPE_SAME), about balanced, so P(same) is not
     swamped by the ~99.5% of edges inside instances. Every edge counts, confirmed or not
     (CONFIRMED_ONLY): a pushed shape is labeled as its user left it."""
-    edges = knn_edges(shape.xyz, 10) if edges is None else edges
+    edges = (kept_edges(shape) if edges is None else edges)
+    edges = knn_edges(shape.xyz, KNN) if edges is None else edges
     y = edge_labels(shape.sem, shape.ins, edges)
     confirmed = getattr(shape, "confirmed", None) if CONFIRMED_ONLY else None
     ok = np.ones(len(edges), bool) if confirmed is None else (confirmed[edges[:, 0]] & confirmed[edges[:, 1]])
@@ -167,6 +169,27 @@ def kept_context(shape: Scan) -> tuple[np.ndarray, float] | None:
     if context is None or spacing is None or context.shape != (shape.n, PER_SCALE * len(SCALES)) or context.dtype != np.float32:
         return None
     return context, float(spacing[0])
+
+
+def edge_arrays(edges: np.ndarray, n: int) -> dict[str, np.ndarray]:
+    """`knn_edges`' output as the store keeps it: v per edge and the number of edges per u, u
+    being sorted (about half the bytes of (E, 2) int32)."""
+    return {"border_v": edges[:, 1].astype(np.int32), "border_per_u": np.bincount(edges[:, 0], minlength=n).astype(np.int32)}
+
+
+def kept_edges(shape: Scan) -> np.ndarray | None:
+    """The shape's kNN edges (`knn_edges(xyz, KNN)`) as the store kept them beside its border
+    context (`prototype.variant_arrays`), or None when absent or not of this shape (then the fit
+    queries them: about 0.23 s CPU of every stored shape's ~0.26 s of border rows at a cold tune)."""
+    kept = getattr(shape, "variants", None) or {}
+    v, per_u = kept.get("border_v"), kept.get("border_per_u")
+    if v is None or per_u is None or per_u.shape != (shape.n,) or int(per_u.sum(dtype=np.int64)) != len(v):
+        return None
+    u = np.repeat(np.arange(shape.n, dtype=np.int64), per_u.astype(np.int64))
+    v = v.astype(np.int64)
+    if len(v) and (v.min() < 0 or v.max() >= shape.n or not (u < v).all()):
+        return None
+    return np.stack([u, v], axis=1)
 
 
 def cached_rows(shape: Scan) -> tuple[np.ndarray, np.ndarray]:

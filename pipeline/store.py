@@ -271,7 +271,8 @@ def variants_file(scan_file: str) -> str:
 
 
 def _read_variants(path: Path, n: int) -> dict[str, np.ndarray] | None:
-    """The kept variant arrays of a scan of n points (normal0, labels{i}, edges{i}), or None when
+    """The kept variant arrays of a scan of n points (normal0, labels{i}, edges{i}; the border
+    context and kNN edges when kept, pipeline.borders), or None when
     absent, unreadable, stale or inconsistent (then tuning computes them again)."""
     if not path.is_file():
         return None
@@ -288,12 +289,16 @@ def _read_variants(path: Path, n: int) -> dict[str, np.ndarray] | None:
             if context.ndim != 2 or len(context) != n or not np.isfinite(context).all() or spacing is None or spacing.shape != (1,):
                 return None
             out["border_context"], out["border_spacing"] = context, spacing
+        edges = {k: z.pop(k) for k in ("border_v", "border_per_u") if k in z}  # and its kNN edges (borders.kept_edges checks them)
+        if edges and (len(edges) != 2 or any(a.ndim != 1 or a.dtype != np.int32 for a in edges.values()) or len(edges["border_per_u"]) != n):
+            return None
+        out.update(edges)
         for i in range((len(z) - 1) // 2):  # normal0, then labels{i} and edges{i} per variant
             sp = _checked_superpoints(z[f"labels{i}"], z[f"edges{i}"], len(z[f"labels{i}"]))
             if sp is None:
                 return None
             out[f"labels{i}"], out[f"edges{i}"] = sp.labels, sp.edges
-        return out if len(out) == len(z) + (2 if context is not None else 0) else None
+        return out if len(out) == len(z) + (2 if context is not None else 0) + len(edges) else None
     except (PartslipError, KeyError, ValueError, TypeError, AttributeError):
         return None
 

@@ -114,6 +114,34 @@ def test_a_stored_shape_keeps_its_border_context_so_a_cold_tune_does_not_compute
     assert np.array_equal(kept[0], fresh[0]) and np.array_equal(kept[1], fresh[1])
 
 
+def test_a_stored_shape_keeps_its_knn_edges_so_a_cold_tune_does_not_query_them(tmp_path, monkeypatch):
+    """The push keeps each shape's kNN edges beside its border context; the border rows of the
+    shape loaded back equal those computed from scratch, without a kNN query at tune time. A
+    variants file from before (no edges) still opens, and its shape's edges are queried."""
+    from pipeline.atomic import atomic_save_npz
+    from pipeline.demo import generate
+    from pipeline.formats import read_arrays
+    from pipeline.store import Store, variants_file
+
+    shape = generate("StorageFurniture", seed=1, points=2500)
+    store = Store(tmp_path)
+    sid = store.push(shape, "StorageFurniture", source="c1")
+    loaded = store.load_shape(sid)
+    assert np.array_equal(borders.kept_edges(loaded), borders.knn_edges(loaded.xyz, borders.KNN))
+    fresh = borders.shape_rows(dataclasses.replace(loaded, variants=None))
+    monkeypatch.setattr(borders, "knn_edges", lambda *a, **k: (_ for _ in ()).throw(AssertionError("kNN queried at tune time")))
+    kept = borders.shape_rows(loaded)
+    assert np.array_equal(kept[0], fresh[0]) and np.array_equal(kept[1], fresh[1])
+    monkeypatch.undo()
+    path = tmp_path / variants_file(next(i for i in store.shapes() if i.id == sid).scan_file)
+    old = {k: v for k, v in read_arrays(path).items() if k not in ("border_v", "border_per_u")}
+    atomic_save_npz(path, **old)  # as written before the edges were kept
+    before = Store(tmp_path).load_shape(sid)
+    assert before.variants is not None and borders.kept_context(before) is not None and borders.kept_edges(before) is None
+    again = borders.shape_rows(before)
+    assert np.array_equal(again[0], fresh[0]) and np.array_equal(again[1], fresh[1])
+
+
 def test_simulate_skip_leaves_out_the_first_shapes(tmp_path):
     import json
 

@@ -323,7 +323,7 @@ def test_push_keeps_the_scans_superpoints_and_tuning_uses_them(tmp_path, chair, 
     kept = store.load_shape(sid).superpoints
     fresh = compute_superpoints(chair)
     assert kept is not None and np.array_equal(kept.labels, fresh.labels) and np.array_equal(kept.edges, fresh.edges)
-    assert sorted(store.load_shape(sid).variants) == ["border_context", "border_spacing", "edges0", "edges1", "labels0", "labels1", "normal0"]
+    assert sorted(store.load_shape(sid).variants) == ["border_context", "border_per_u", "border_spacing", "border_v", "edges0", "edges1", "labels0", "labels1", "normal0"]
     prototype._SAMPLES.clear()
     shape = store.load_shape(sid)
     no_cut = lambda *a, **k: pytest.fail("superpoints cut at tune time")  # noqa: E731
@@ -353,7 +353,7 @@ def test_push_keeps_the_scans_superpoints_and_tuning_uses_them(tmp_path, chair, 
     shapes = training_set(store, Project.open(tmp_path), "Chair").shapes
     assert shapes[0].superpoints is not None and path.is_file() and shapes[0].variants is not None and vpath.is_file()  # computed once and kept
     assert np.array_equal(store.load_shape(sid).superpoints.labels, fresh.labels)
-    assert sorted(store.load_shape(sid).variants) == ["border_context", "border_spacing", "edges0", "edges1", "labels0", "labels1", "normal0"]
+    assert sorted(store.load_shape(sid).variants) == ["border_context", "border_per_u", "border_spacing", "border_v", "edges0", "edges1", "labels0", "labels1", "normal0"]
     store.remove(sid)
     assert not path.exists() and not vpath.exists()
 
@@ -418,4 +418,4 @@ def test_the_apps_push_leaves_the_variants_to_the_worker(tmp_path, chair, monkey
     vpath = tmp_path / variants_file(store.shape(sid).scan_file)
     assert not vpath.exists() and store.load_shape(sid).variants is None
     training_set(store, Project.open(tmp_path), "Chair")
-    assert vpath.is_file() and sorted(store.load_shape(sid).variants) == ["border_context", "border_spacing", "edges0", "edges1", "labels0", "labels1", "normal0"]
+    assert vpath.is_file() and sorted(store.load_shape(sid).variants) == ["border_context", "border_per_u", "border_spacing", "border_v", "edges0", "edges1", "labels0", "labels1", "normal0"]

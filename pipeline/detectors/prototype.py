@@ -176,7 +176,8 @@ def variant_arrays(shape: Scan) -> dict[str, np.ndarray]:
     superpoint cuts at each cold tune (`bench detect`, 16 StorageFurniture shapes from a store:
     37.8 s CPU before, 9.1 s with them kept). Also the shape's per-point border context
     (`pipeline.borders.point_context`: context, spacing), which the border model's fit would
-    otherwise compute again for every stored shape at each cold tune (about 1 s CPU a shape)."""
+    otherwise compute again for every stored shape at each cold tune (about 1 s CPU a shape), and
+    its kNN edges (`pipeline.borders.kept_edges`)."""
     from pipeline import borders
 
     variants = input_variants(shape)
@@ -186,6 +187,7 @@ def variant_arrays(shape: Scan) -> dict[str, np.ndarray]:
         out[f"labels{i}"], out[f"edges{i}"] = np.asarray(sp.labels, np.int32), np.asarray(sp.edges, np.int32).reshape(-1, 2)
     context, spacing = borders.point_context(shape.xyz, shape.normal)
     out["border_context"], out["border_spacing"] = np.asarray(context, np.float32), np.array([spacing], np.float64)
+    out.update(borders.edge_arrays(borders.knn_edges(shape.xyz, borders.KNN), shape.n))  # and its kNN edges (~0.23 s CPU a shape at each cold tune)
     return out
 
 
