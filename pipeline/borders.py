@@ -33,16 +33,20 @@ them), most of the rest 1-3 kNN hops off it. Trust weights tried, none better of
 labels (AUC / <0.9): same edges within 2 hops of a stored border dropped 0.942 / 19; border edges
 weighted 1 - hand affinity 0.942 / 20, or kept below hand affinity 0.2 (57% on a true border)
 0.930 / 21; part-to-part borders x3 0.945 / 19; a first 20-round fit re-weighing labels it finds
-implausible 0.945 / 18, but in replays 276 clicks against 239.
-Why Oven and Refrigerator do not gain (ground-truth-trained, leave-one-out on 7 following shapes,
-first 10 shapes; crossing edges left joined / inside edges cut, hand -> learned): Oven 3.9% -> 2.7% /
-4.4% -> 8.1%, Refrigerator 13.9% -> 12.6% / 3.0% -> 6.0%, StorageFurniture 11.8% -> 4.1% / 6.9% ->
-12.2%. Everywhere the model about doubles the cuts inside instances; only on StorageFurniture does it
-also close most joined borders. Oven's doors meet the body at sharp concave creases the hand affinity
-already cuts (few leaks to close); Refrigerator's leaking borders the model does not find either.
-Replays (4+ stored start states, hand -> a model trained on 7 other shapes' ground truth): Oven 154
--> 162 clicks (55 instances): even a clean model costs clicks there; Refrigerator 168 -> 160 (21
-instances): a few, so a cleaner or larger store might still gain there.
+implausible 0.945 / 18, but in replays 276 clicks against 239. Moving stored borders onto the
+nearest hand crease (points within 2-4 hops take the nearest interior label along -log affinity)
+put fewer of them on a true border (39% -> 30-32%): the true ones the model needs run where the
+geometry is weak.
+Why Oven and Refrigerator do not gain (ground-truth-trained, leave-one-out on the 7 following of
+the first 10 shapes; crossing edges with affinity > 0.5, hand -> learned): Oven 3.9% -> 2.7%,
+Refrigerator 13.9% -> 12.6%, StorageFurniture 11.8% -> 4.1%. Oven's doors meet the body at sharp
+concave creases the hand affinity already cuts (few joined borders to close); Refrigerator's joined
+borders the model does not find. Inside edges cut below the crease: at one crease the learned
+affinity adds few (Oven at 0.05: 4.4% -> 4.5%), LEARNED_CREASE 0.15 against CREASE 0.05 doubles them
+(Oven 4.4% -> 8.1%: finer atoms). Replays (4+ stored start states, a model fit on 7 other shapes'
+ground truth, LEARNED_CREASE 0.15 / 0.05; hand): Oven 162 / 155 (hand 154, 55 instances),
+Refrigerator 160 / 164 (hand 168, 21), Table 594 / 627 (86), StorageFurniture with the store's model
+239 / 238 (39). So Oven's loss is the finer atoms, which Table needs: the crease stays.
 """
 
 from __future__ import annotations
