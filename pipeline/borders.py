@@ -20,6 +20,33 @@ shapes stored, hand -> learned): StorageFurniture shapes 9-16 (`--skip 8 --limit
 CPU at 50k points (features and predict, once, with the region graph).
 
 The model is LightGBM's own text (`model_to_string`) in the prompt's meta: no file runs code.
+
+Cleaner labels from the store were measured and not kept (h12b). On a simulated StorageFurniture store
+(first 8 shapes, one order, stops at IoU 0.9), replays of the 4+ stored start states (39 instances):
+store labels 239 clicks, the *same* 7 stored shapes with ground-truth labels 232, ground truth of the
+next 7 shapes in file order 204. So the old "ground-truth-trained 200" came mostly from which shapes
+it was trained on, not from clean labels: a perfect store of these shapes is worth 7 clicks here.
+Offline (fit on the 8 stored shapes, scored on the 16 other SF shapes' ground truth: edge AUC /
+instances whose best reachable IoU < 0.9): store labels 0.944 / 19 of 53, ground truth 0.958 / 16.
+Stored border edges on a ground-truth border: 39% overall, 83% between two labeled instances (11% of
+them), most of the rest 1-3 kNN hops off it. Trust weights tried, none better offline than store
+labels (AUC / <0.9): same edges within 2 hops of a stored border dropped 0.942 / 19; border edges
+weighted 1 - hand affinity 0.942 / 20, or kept below hand affinity 0.2 (57% on a true border)
+0.930 / 21; part-to-part borders x3 0.945 / 19; a first 20-round fit re-weighing labels it finds
+implausible 0.945 / 18, but in replays 276 clicks against 239. Moving stored borders onto the
+nearest hand crease (points within 2-4 hops take the nearest interior label along -log affinity)
+put fewer of them on a true border (39% -> 30-32%): the true ones the model needs run where the
+geometry is weak.
+Why Oven and Refrigerator do not gain (ground-truth-trained, leave-one-out on the 7 following of
+the first 10 shapes; crossing edges with affinity > 0.5, hand -> learned): Oven 3.9% -> 2.7%,
+Refrigerator 13.9% -> 12.6%, StorageFurniture 11.8% -> 4.1%. Oven's doors meet the body at sharp
+concave creases the hand affinity already cuts (few joined borders to close); Refrigerator's joined
+borders the model does not find. Inside edges cut below the crease: at one crease the learned
+affinity adds few (Oven at 0.05: 4.4% -> 4.5%), LEARNED_CREASE 0.15 against CREASE 0.05 doubles them
+(Oven 4.4% -> 8.1%: finer atoms). Replays (4+ stored start states, a model fit on 7 other shapes'
+ground truth, LEARNED_CREASE 0.15 / 0.05; hand): Oven 162 / 155 (hand 154, 55 instances),
+Refrigerator 160 / 164 (hand 168, 21), Table 594 / 627 (86), StorageFurniture with the store's model
+239 / 238 (39). So Oven's loss is the finer atoms, which Table needs: the crease stays.
 """
 
 from __future__ import annotations
@@ -36,6 +63,7 @@ from pipeline.scan import Scan
 from pipeline.superpoints import KNN_WORKERS, knn_edges
 
 SCALES = (10, 30)  # neighbourhood sizes (kNN) of the local shape features
+KNN = 10  # the point graph's neighbours (pipeline.region.point_graph's k): the edges a model learns on
 PER_SCALE = 6  # point_context's columns per scale
 EDGE_ROWS = 300_000  # at most this many sampled edges over the stored shapes
 SHAPE_CROSS = 20_000  # per stored shape: at most this many edges crossing an instance border
@@ -123,7 +151,8 @@ def shape_rows(shape: Scan, edges: np.ndarray | None = None, seed: int = 0) -> t
     SHAPE_CROSS) and as many others (at least SHAPE_SAME), about balanced, so P(same) is not
     swamped by the ~99.5% of edges inside instances. Every edge counts, confirmed or not
     (CONFIRMED_ONLY): a pushed shape is labeled as its user left it."""
-    edges = knn_edges(shape.xyz, 10) if edges is None else edges
+    edges = (kept_edges(shape) if edges is None else edges)
+    edges = knn_edges(shape.xyz, KNN) if edges is None else edges
     y = edge_labels(shape.sem, shape.ins, edges)
     confirmed = getattr(shape, "confirmed", None) if CONFIRMED_ONLY else None
     ok = np.ones(len(edges), bool) if confirmed is None else (confirmed[edges[:, 0]] & confirmed[edges[:, 1]])
@@ -144,6 +173,27 @@ def kept_context(shape: Scan) -> tuple[np.ndarray, float] | None:
     if context is None or spacing is None or context.shape != (shape.n, PER_SCALE * len(SCALES)) or context.dtype != np.float32:
         return None
     return context, float(spacing[0])
+
+
+def edge_arrays(edges: np.ndarray, n: int) -> dict[str, np.ndarray]:
+    """`knn_edges`' output as the store keeps it: v per edge and the number of edges per u, u
+    being sorted (about half the bytes of (E, 2) int32)."""
+    return {"border_v": edges[:, 1].astype(np.int32), "border_per_u": np.bincount(edges[:, 0], minlength=n).astype(np.int32)}
+
+
+def kept_edges(shape: Scan) -> np.ndarray | None:
+    """The shape's kNN edges (`knn_edges(xyz, KNN)`) as the store kept them beside its border
+    context (`prototype.variant_arrays`), or None when absent or not of this shape (then the fit
+    queries them: about 0.23 s CPU of every stored shape's ~0.26 s of border rows at a cold tune)."""
+    kept = getattr(shape, "variants", None) or {}
+    v, per_u = kept.get("border_v"), kept.get("border_per_u")
+    if v is None or per_u is None or per_u.shape != (shape.n,) or int(per_u.sum(dtype=np.int64)) != len(v):
+        return None
+    u = np.repeat(np.arange(shape.n, dtype=np.int64), per_u.astype(np.int64))
+    v = v.astype(np.int64)
+    if len(v) and (v.min() < 0 or v.max() >= shape.n or not (u < v).all()):
+        return None
+    return np.stack([u, v], axis=1)
 
 
 def cached_rows(shape: Scan) -> tuple[np.ndarray, np.ndarray]:
