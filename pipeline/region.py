@@ -67,7 +67,7 @@ click adds are ones a Ctrl-click had removed. Tried on those shapes and not kept
 further click to 2x its distance to the instance (8.21) or a Ctrl-click to 2x its distance to the
 outside (9.00), both only after an instance's 5th click (8.24: fewer IoU drops, many more tiny
 clicks); dropping a piece's parts thicker than 1.5x / 2.5x that distance (8.11 / 7.86: the frame
-strips between drawers are as thin as the rim); BEND 2.5 (8.39); GAP 4 (8.36); RINGS 12 (7.77, the
+strips between drawers are as thin as the rim); BEND 2.5 (8.39); GAP 4 (8.36); COLOR 16 (7.85); CONCAVE 20 (7.98); RINGS 12 (7.77, the
 same: the walker's domain ends at the band atoms); a piece only where every level agrees (7.68; on
 the held-out shapes 7.60 -> 7.60, and in StorageFurniture store replays at 4+ stored 5.80 -> 6.05);
 stopping a click's piece halfway to what Ctrl-clicks removed (7.73). The borders are missing from
