@@ -55,23 +55,24 @@ instance of the first 5 StorageFurniture shapes of ../shared/data/fused (from no
 at reg 0.05): mean IoU 0.51 with the cut, 0.39 with the walker; median 11 vs 61 ms CPU a click.
 At the point level the walker is used (no pull towards short borders there).
 
-Why instances end at the 20-click cap (measured from nothing, /tmp/h12t/traj.py, Table shapes 1-6 and
-StorageFurniture 1-8 in file order: 7.77 clicks per instance, 21.6% capped): the clicks oscillate.
-On capped instances 60% of the points a further click adds lie outside the instance (71% on the
-held-out shapes), and 23% of what a Ctrl-click removes is the instance's own; 18% of their clicks
-lower the IoU. A tabletop at IoU 0.81 misses only its rim (934 of 982 missed points face sideways),
-and a click in the middle of the front rim adds the flush drawer fronts and frame coplanar with it
-(2,074 of 2,427 points); a Ctrl-click on a drawer's wrongly held top strip takes the drawer's front
-over the convex 90-degree bend (607 of 731 points, IoU 0.79 -> 0.40). Only 13% of the wrong points a
-click adds are ones a Ctrl-click had removed. Tried on those shapes and not kept: bounding a
-further click to 2x its distance to the instance (8.21) or a Ctrl-click to 2x its distance to the
-outside (9.00), both only after an instance's 5th click (8.24: fewer IoU drops, many more tiny
-clicks); dropping a piece's parts thicker than 1.5x / 2.5x that distance (8.11 / 7.86: the frame
-strips between drawers are as thin as the rim); BEND 2.5 (8.39); GAP 4 (8.36); COLOR 16 (7.85); CONCAVE 20 (7.98); RINGS 12 (7.77, the
-same: the walker's domain ends at the band atoms); a piece only where every level agrees (7.68; on
-the held-out shapes 7.60 -> 7.60, and in StorageFurniture store replays at 4+ stored 5.80 -> 6.05);
-stopping a click's piece halfway to what Ctrl-clicks removed (7.73). The borders are missing from
-the affinity (flush, coplanar parts), not from what a click does with it.
+Why instances end at the 20-click cap (measured from nothing, /tmp/h12t/traj.py, Table shapes 1-6
+and StorageFurniture 1-8 in file order: 7.77 clicks per instance, 21.6% capped): the clicks
+oscillate. On capped instances 60% of the points a further click adds lie outside the instance (71%
+on the held-out shapes), and 23% of what a Ctrl-click removes is the instance's own; 18% of their
+clicks lower the IoU. A tabletop at IoU 0.81 misses only its rim (934 of 982 missed points face
+sideways), and a click in the middle of the front rim adds the flush drawer fronts and frame
+coplanar with it (2,074 of 2,427 points); a Ctrl-click on a drawer's wrongly held top strip takes
+the drawer's front over the convex 90-degree bend (607 of 731 points, IoU 0.79 -> 0.40). Only 13% of
+the wrong points a click adds are ones a Ctrl-click had removed. Tried on those shapes and not kept:
+bounding a further click to 2x its distance to the instance (8.21) or a Ctrl-click to 2x its
+distance to the outside (9.00), both only after an instance's 5th click (8.24: fewer IoU drops, many
+more tiny clicks); dropping a piece's parts thicker than 1.5x / 2.5x that distance (8.11 / 7.86: the
+frame strips between drawers are as thin as the rim); BEND 2.5 (8.39); GAP 4 (8.36); COLOR 16
+(7.85); CONCAVE 20 (7.98); RINGS 12 (7.77, the same: the walker's domain ends at the band atoms); a
+piece only where every level agrees (7.68; on the held-out shapes 7.60 -> 7.60, and in
+StorageFurniture store replays at 4+ stored 5.80 -> 6.05); stopping a click's piece halfway to what
+Ctrl-clicks removed (7.73). The borders are missing from the affinity (flush, coplanar parts), not
+from what a click does with it.
 """
 
 from __future__ import annotations
