@@ -32,18 +32,20 @@ seed alone gave 57.7 / 54.4 / 52.9):
 - variant rows drawn per variant (prototype.VARIANT_SHARE split evenly): 56.3 / 53.6 / 52.1
   (seed 0); the two variants' cuts are about as fine already (three Bottle test shapes: 465-746
   superpoints without normals, 557-814 at 10k), so it changed little but which rows were drawn.
-Next session (h11n), also not kept, seed 0, the same three mIoU against 58.5 / 54.5 / 54.2.
-Moments of the points within a fixed metric radius of each superpoint, as 20 more columns (0.15 / 0.3 of the scan's RMS radius): 57.1 / 53.5 / 52.8 and
-55.8 / 52.9 / 53.3. Size relative to the scan's median superpoint, in place of size / scan points:
-56.5 / 55.9 / 52.7. The size column moved by the store's mean grain (log median superpoint / points)
-of the scan's input regime (estimated normals, told by recomputing 32 points' normals; under 50k
-points): 58.9 / 53.9 / 53.2; also the spreads: 60.3 / 53.2 / 54.5; by the scan's own grain against
-the store's file-normal grain: 57.7 / 52.9 / 53.8. Probabilities smoothed over superpoints within
-0.25 of the RMS radius instead of graph neighbours: 57.6 / 54.0 / 53.0. kNN among the training rows
-of the scan's own regime: 58.1 / 55.0 / 54.5, with every variant row kept for it: 58.6 / 54.3 / 54.3.
-Variant rows weighted x2 / x0.5: 58.4 / 54.0 / 53.6 and 58.6 / 54.9 / 52.7. None is past the
-one-seed noise (about 1.5). Granularity is not all of it: Bottle_3517's lid is cut into 52 pieces
-with estimated normals against 49 with the file's, and still falls from 82 to 60 IoU.
+Next session (h11n), also not kept, seed 0, the same three mIoU against 58.5 / 54.5 / 54.2. Moments
+of the points within a fixed metric radius of each superpoint, as 20 more columns (0.15 / 0.3 of the
+scan's RMS radius): 57.1 / 53.5 / 52.8 and 55.8 / 52.9 / 53.3. Size relative to the scan's median
+superpoint, in place of size / scan points: 56.5 / 55.9 / 52.7. The size column moved by the store's
+mean grain (log median superpoint / points) of the scan's input regime (estimated normals, told by
+recomputing 32 points' normals; under 50k points): 58.9 / 53.9 / 53.2; also the spreads: 60.3 / 53.2
+/ 54.5 (canonical over seeds 0 1 2: 59.7 against 58.3, StorageFurniture 56.4 against 53.3: a lead
+for the 8-shot mIoU, but the no-normals loss grows to 7); by the scan's own grain against the
+store's file-normal grain: 57.7 / 52.9 / 53.8. Probabilities smoothed over superpoints within 0.25
+of the RMS radius instead of graph neighbours: 57.6 / 54.0 / 53.0. kNN among the training rows of
+the scan's own regime: 58.1 / 55.0 / 54.5, with every variant row kept for it: 58.6 / 54.3 / 54.3.
+Variant rows weighted x2 / x0.5: 58.4 / 54.0 / 53.6 and 58.6 / 54.9 / 52.7. None is past the one-
+seed noise (about 1.5). Granularity is not all of it: Bottle_3517's lid is cut into 52 pieces with
+estimated normals against 49 with the file's, and still falls from 82 to 60 IoU.
 """
 
 from __future__ import annotations
