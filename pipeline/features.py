@@ -43,9 +43,9 @@ for the 8-shot mIoU, but the no-normals loss grows to 7); by the scan's own grai
 store's file-normal grain: 57.7 / 52.9 / 53.8. Probabilities smoothed over superpoints within 0.25
 of the RMS radius instead of graph neighbours: 57.6 / 54.0 / 53.0. kNN among the training rows of
 the scan's own regime: 58.1 / 55.0 / 54.5, with every variant row kept for it: 58.6 / 54.3 / 54.3.
-Variant rows weighted x2 / x0.5: 58.4 / 54.0 / 53.6 and 58.6 / 54.9 / 52.7. None is past the one-
-seed noise (about 1.5). Granularity is not all of it: Bottle_3517's lid is cut into 52 pieces with
-estimated normals against 49 with the file's, and still falls from 82 to 60 IoU.
+Variant rows weighted x2 / x0.5: 58.4 / 54.0 / 53.6 and 58.6 / 54.9 / 52.7. None is past the
+one-seed noise (about 1.5). Granularity is not all of it: Bottle_3517's lid is cut into 52 pieces
+with estimated normals against 49 with the file's, and still falls from 82 to 60 IoU.
 """
 
 from __future__ import annotations
