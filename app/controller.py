@@ -35,12 +35,12 @@ from typing import Callable
 import numpy as np
 
 from app.editing import EditSession, SessionRegistry
-from app.picking import point_spacing
-from app.state import ClientView, ScanInfo
 from app.exporting import ExportActions
 from app.orienting import OrientActions
+from app.picking import point_spacing
 from app.queueing import QueueActions
 from app.reviewing import ReviewActions
+from app.state import ClientView, ScanInfo
 from app.tools import ToolActions
 from pipeline.apart import superpoints_apart
 from pipeline.borders import model_of
