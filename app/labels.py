@@ -6,22 +6,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-
-def global_instances(sem: np.ndarray, ins: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """Files may number instances per part (leg 0..3, arm 0..1); the model needs ids unique over
-    the scan, so every labeled (sem, ins) pair gets its own id. Unlabeled points get -1."""
-    sem = np.asarray(sem, np.int32).copy()
-    ins = np.zeros_like(sem) if ins is None else np.asarray(ins, np.int32)
-    labeled = sem >= 0
-    out = np.full(sem.shape, -1, np.int32)
-    if labeled.any():
-        # ids in (sem, ins) order, as np.unique(axis=0) of the pairs gave, from one int64 key per
-        # point: the row-wise unique sorted 2M structured rows holding the GIL (~5 s server stall)
-        key = sem[labeled].astype(np.int64) * 2**32 + (ins[labeled].astype(np.int64) + 2**31)
-        _, ids = np.unique(key, return_inverse=True)
-        out[labeled] = ids
-    sem[~labeled] = -1
-    return sem, out
+from pipeline.labels import global_instances  # noqa: F401 (re-exported: the editing model's helpers live here)
 
 
 def majority_labels(superpoints: np.ndarray, sem: np.ndarray, ins: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -59,6 +59,7 @@ from typing import Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pipeline.labels import global_instances
 from pipeline.scan import Scan
 from pipeline.superpoints import KNN_WORKERS, knn_edges
 
@@ -140,8 +141,6 @@ def edge_features(scan: Scan, edges: np.ndarray, context: tuple[np.ndarray, floa
 
 def edge_labels(sem: np.ndarray, ins: np.ndarray, edges: np.ndarray) -> np.ndarray:
     """(E,) 1 where u and v carry different instances or parts, or one of them none."""
-    from app.labels import global_instances
-
     _, g = global_instances(sem, ins)
     return (g[edges[:, 0]] != g[edges[:, 1]]).astype(np.int8)
 
