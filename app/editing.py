@@ -236,6 +236,9 @@ class EditSession:
                 mask = held | (mask & ball)
             if not negative and region_mod.ONLY_ADDS:
                 mask |= held  # a click only adds: it says nothing against what the instance holds
+            if not negative and region_mod.LIP:  # a planar region takes its raised frame (a door panel's)
+                free = ((self.ins < 0) | held | ~self.confirmed) & (removed <= 0)
+                mask |= region_mod.lip(self.scan.xyz, self.scan.normal, graph, mask, free)
             idx = np.flatnonzero(mask | held)
             sem_new = np.where(mask[idx], part, -1).astype(np.int32)
             ins_new = np.where(mask[idx], instance, -1).astype(np.int32)

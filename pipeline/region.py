@@ -73,6 +73,24 @@ piece only where every level agrees (7.68; on the held-out shapes 7.60 -> 7.60, 
 StorageFurniture store replays at 4+ stored 5.80 -> 6.05); stopping a click's piece halfway to what
 Ctrl-clicks removed (7.73). The borders are missing from the affinity (flush, coplanar parts), not
 from what a click does with it.
+
+The rim (h12x; from nothing on the same tuning set, `traj.py $TUNE NAME=VALUE`, 7.77 on main;
+store replays `MIN_STORED=4 ... rp.py /tmp/h12p/cap_C hand`, main: Refrigerator 168 clicks, 21
+instances; StorageFurniture 253, 39). Convex bends dearer to cut (a factor on BEND for convex
+bends only, concave creases kept at BEND x CONCAVE): 0.5 / 0.3 / 0.1 gave 7.78 / 7.69 / 7.88, and
+0.3 on the held-out set 7.60 -> 7.85; CONCAVE 5: 7.91. A rim rule (points facing sideways to a
+planar region, |cos| < 0.5, behind its surface, within 3 / 5 point spacings and connected to it):
+7.94 / 8.26, Refrigerator replays 168 -> 189; only points at least half a spacing behind: 7.75,
+replays 175. Why: on Table_23372 the tabletop's back edge face is unlabeled in the ground truth
+(156 of the 332 points the rule added at the first click), and at later clicks it extended the
+drawer fronts a region had already overshot into. What a Refrigerator door misses is not a
+convex rim either: after one click (replay state 10) 866 of its 3,969 points are missed, 72% of
+them facing front, a median 1.56 spacings in front of the panel: a raised frame round the panel,
+which meets it at a concave step and so is cut off as a border. LIP takes it: the free points
+facing the region's way, 0.5 to LIP spacings in front of it and within LIP_REACH of it, in faces
+that end there (LIP_ENDS: a proud face going on past LIP_REACH is a frame or a neighbour; the
+door's IoU after one click 0.78 -> 0.92 without it, 0.94 with it). LIP 3: tuning set 7.77 ->
+7.77 (every shape's clicks the same), replays Refrigerator 168 -> 138, StorageFurniture 253 -> 252.
 """
 
 from __future__ import annotations
@@ -85,7 +103,7 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import spsolve
-from scipy.spatial import cKDTree
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from pipeline.scan import Scan
 from pipeline.superpoints import CUT_POINTS, KNN_WORKERS, Superpoints, knn_edges, sample_of_points, voxel_sample
@@ -119,6 +137,11 @@ RINGS = 6  # point-level refinement reaches this many kNN hops from the atom-lev
 CREASE = 0.05  # point edges below this affinity split a superpoint into atoms
 BORDERS_IN = "both"  # a learned affinity sets the cut's capacities and the atoms ("both") or the atoms only ("atoms")
 LEARNED_CREASE = 0.15  # ... with a learned border affinity (hand x P(same)): leave-one-out on fused Table, best reachable IoU 0.77 at 0.05, 0.81 at 0.15, 0.80 at 0.3
+LIP = 0.0  # app.editing: a click's planar region takes the faces standing proud round it, facing its way, up to this many spacings in front (lip; 0: off)
+LIP_REACH = 6.0  # ... and this many spacings from it
+LIP_ENDS = True  # ... only faces that end within LIP_REACH (not a frame or a neighbour going on past it)
+LIP_OUTSIDE = True  # ... only outside the region's outline (its convex hull in its plane), not a handle plate on it
+LIP_PLANAR = 0.7  # ... where at least this share of the region faces along its main normal (|cos| > 0.9)
 MIN_ATOM = 5  # smaller pieces of a superpoint are specks, not atoms
 # Scans of more points than this get their region graph and levels on the superpoints' own voxel
 # sample (pipeline.superpoints.voxel_sample): at 2M points the full point graph held ~1.8 GB and a
@@ -142,6 +165,7 @@ class PointGraph:
     tree: cKDTree | None = None  # over the sample's points
     crease: float = CREASE  # edges below this affinity split superpoints into atoms (LEARNED_CREASE: a learned affinity)
     split: np.ndarray | None = None  # (E,) the affinity atoms split by, where it is not `affinity` (BORDERS_IN "atoms")
+    spacing: float = 0.0  # median kNN edge length (the sample's on a sampled graph)
 
     @property
     def n(self) -> int:
@@ -178,7 +202,9 @@ def point_graph(scan: Scan, k: int = 10, max_points: int | None = None, borders:
         grid = voxel_sample(scan.xyz, max_points)
         sub = scan.subset(grid.idx)
         g = point_graph(sub, k, max_points=grid.idx.size, borders=borders)
-        return PointGraph(g.edges, g.affinity, g.degree, g.weights, grid.idx, sample_of_points(grid, scan.xyz), scan.xyz, cKDTree(sub.xyz), g.crease, g.split)
+        return PointGraph(
+            g.edges, g.affinity, g.degree, g.weights, grid.idx, sample_of_points(grid, scan.xyz), scan.xyz, cKDTree(sub.xyz), g.crease, g.split, g.spacing,
+        )
     edges = knn_edges(scan.xyz, k)
     u, v = edges[:, 0], edges[:, 1]
     x, n = scan.xyz.astype(np.float64), scan.normal.astype(np.float64)
@@ -205,7 +231,7 @@ def point_graph(scan: Scan, k: int = 10, max_points: int | None = None, borders:
     degree = np.bincount(u, affinity, scan.n) + np.bincount(v, affinity, scan.n)
     n_ = scan.n
     weights = sparse.coo_matrix((np.r_[affinity, affinity], (np.r_[u, v], np.r_[v, u])), shape=(n_, n_)).tocsr()
-    return PointGraph(edges, affinity, degree, weights, crease=crease, split=split)
+    return PointGraph(edges, affinity, degree, weights, crease=crease, split=split, spacing=float(np.median(d)) if len(d) else 0.0)
 
 
 def atoms(graph: PointGraph, labels: np.ndarray, min_size: int = MIN_ATOM) -> np.ndarray:
@@ -420,6 +446,56 @@ def near_click(xyz: np.ndarray, point: int, held: np.ndarray, scale: float | Non
     x = xyz.astype(np.float64)
     d = float(np.sqrt(((x[held] - x[point]) ** 2).sum(axis=1).min())) if held.any() else np.inf
     return ((x - x[point]) ** 2).sum(axis=1) <= (scale * d) ** 2
+
+
+def lip(xyz: np.ndarray, normal: np.ndarray, graph: PointGraph, mask: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """(N,) bool: `free` points facing the planar region's way (|cos| > 0.9), 0.5 to LIP point
+    spacings in front of its surface and within LIP_REACH spacings of it: a door panel's raised
+    frame, which meets the panel at a concave step and so is cut off from it."""
+    out = np.zeros(len(mask), bool)
+    idx = np.flatnonzero(mask)
+    if LIP <= 0 or len(idx) < 50 or graph.spacing <= 0:
+        return out
+    n = normal[idx].astype(np.float64)
+    axis = np.linalg.eigh(n.T @ n)[1][:, -1]
+    if np.mean(np.abs(n @ axis) > 0.9) < LIP_PLANAR:
+        return out
+    reach = LIP_REACH * graph.spacing
+    x = xyz.astype(np.float64)
+    lo, hi = x[idx].min(axis=0) - 2 * reach, x[idx].max(axis=0) + 2 * reach
+    near = np.flatnonzero(np.all((x >= lo) & (x <= hi), axis=1) & free & ~mask)
+    near = near[np.abs(normal[near].astype(np.float64) @ axis) > 0.9]
+    if not len(near):
+        return out
+    d, j = cKDTree(x[idx]).query(x[near], distance_upper_bound=2 * reach)
+    ok = np.isfinite(d)
+    near, j, d = near[ok], j[ok], d[ok]
+    h = -np.einsum("ij,ij->i", x[near] - x[idx[j]], normal[idx[j]].astype(np.float64)) / graph.spacing
+    same = np.einsum("ij,ij->i", normal[near].astype(np.float64), normal[idx[j]].astype(np.float64)) > 0.9
+    keep = same & (h <= -0.5) & (h >= -LIP)
+    near, d = near[keep], d[keep]
+    if not len(near):
+        return out
+    if graph.sample is None and LIP_ENDS:  # a face that goes on past LIP_REACH is a frame or a neighbour, not the region's lip
+        cand = np.zeros(len(mask), bool)
+        cand[near] = True
+        e = graph.edges
+        inner = cand[e[:, 0]] & cand[e[:, 1]]
+        comp = connected_components(sparse.coo_matrix((np.ones(int(inner.sum())), (e[inner, 0], e[inner, 1])), shape=(len(mask), len(mask))), directed=False)[1][near]
+        far = np.zeros(int(comp.max()) + 1)
+        np.maximum.at(far, comp, d)
+        near, d = near[far[comp] <= reach], d[far[comp] <= reach]
+    near = near[d <= reach]
+    if LIP_OUTSIDE and len(near):  # a frame lies round the region's outline; a handle plate on it lies within
+        u = np.linalg.svd(np.eye(3) - np.outer(axis, axis))[0][:, :2]  # the region's plane
+        try:
+            hull = ConvexHull(x[idx] @ u)
+        except QhullError:
+            return out
+        inside = (hull.equations[:, :2] @ (x[near] @ u).T + hull.equations[:, 2:3] <= 0.5 * graph.spacing).all(axis=0)
+        near = near[~inside]
+    out[near] = True
+    return out
 
 
 def farthest_point(xyz: np.ndarray, idx: np.ndarray, point: int) -> int:

@@ -7,6 +7,7 @@ import pytest
 from test_region import iou, seed_of, superpoints_of, two_boxes
 
 from app.editing import EditSession
+from pipeline.scan import make_scan
 from pipeline.segmentation import Segmentation
 
 
@@ -204,3 +205,53 @@ def test_a_further_click_on_a_too_big_atom_adds_only_what_lies_near_it():
     new = (s.ins == inst) & ~held
     assert new[click] and new.sum() < 0.5 * scan.n  # not the whole rest of the plane
     assert np.linalg.norm(x[new] - x[click], axis=1).max() <= region.NEAR_CLICK * d + 1e-6
+
+
+def lipped_door(width: int):
+    """A door panel (front +z) with a raised frame round it, 2 grid steps proud and `width` steps
+    wide: inner step walls facing the panel, outer walls down to a body plane behind (concave
+    crease there). Returns the scan, per-point face (0 panel, 1 step walls, 2 frame, 3 outer
+    walls, 4 body) and superpoints, one per face."""
+    from test_region import H, _face
+
+    ex, ey, ez = np.eye(3)
+    p, a, w = 28, 0.3, width * H
+    b = a + p * H
+    inside = lambda q: (q[:, 0] > a) & (q[:, 0] < b) & (q[:, 1] > a) & (q[:, 1] < b)  # noqa: E731
+    parts = [_face([a, a, 0], ex, ey, p, p, ez)]
+    steps = [_face([a, a, 0], ey, ez, p, 2, ex), _face([b, a, 0], ey, ez, p, 2, -ex), _face([a, a, 0], ex, ez, p, 2, ey), _face([a, b, 0], ex, ez, p, 2, -ey)]
+    frame = _face([a - w, a - w, 2 * H], ex, ey, p + 2 * width, p + 2 * width, ez)
+    n = p + 2 * width
+    outer = [
+        _face([a - w, a - w, -2 * H], ey, ez, n, 4, -ex), _face([b + w, a - w, -2 * H], ey, ez, n, 4, ex),
+        _face([a - w, a - w, -2 * H], ex, ez, n, 4, -ey), _face([a - w, b + w, -2 * H], ex, ez, n, 4, ey),
+    ]
+    body = _face([a - w - 10 * H, a - w - 10 * H, -2 * H], ex, ey, n + 20, n + 20, ez)
+    lo, hi = a - w, b + w
+    body_keep = ~((body[0][:, 0] > lo) & (body[0][:, 0] < hi) & (body[0][:, 1] > lo) & (body[0][:, 1] < hi))
+    faces = [parts, steps, [(frame[0][~inside(frame[0])], frame[1][~inside(frame[0])])], outer, [(body[0][body_keep], body[1][body_keep])]]
+    xyz = np.concatenate([q for group in faces for q, _ in group])
+    normal = np.concatenate([m for group in faces for _, m in group])
+    face = np.concatenate([np.full(len(q), f) for f, group in enumerate(faces) for q, _ in group])
+    scan = make_scan(xyz, np.full((len(xyz), 3), 128, np.uint8), normal=normal)
+    return scan, face, superpoints_of(scan, face)
+
+
+def test_a_click_on_a_door_panel_takes_its_raised_frame_but_not_a_frame_that_goes_on(monkeypatch):
+    from pipeline import region
+
+    scan, face, sp = lipped_door(width=3)
+    click = int(seed_of(scan, face == 0)[0])
+    frame = face == 2
+    s = EditSession(scan, sp, parts=("door",))
+    monkeypatch.setattr(region, "LIP", 0.0)
+    alone = s.ins == s.region_click(click, part=0)
+    assert iou(alone, face == 0) > 0.95 and (alone & frame).mean() < 0.05  # the concave step cuts the frame off
+    monkeypatch.setattr(region, "LIP", 3.0)
+    s = EditSession(scan, sp, parts=("door",))
+    got = s.ins == s.region_click(click, part=0)
+    assert (got & frame).sum() > 0.95 * frame.sum() and not (got & (face == 4)).any()
+    scan, face, sp = lipped_door(width=12)  # a proud frame wider than LIP_REACH: the cabinet's, not the panel's
+    s = EditSession(scan, sp, parts=("door",))
+    got = s.ins == s.region_click(int(seed_of(scan, face == 0)[0]), part=0)
+    assert (got & (face == 2)).sum() < 0.05 * (face == 2).sum()
