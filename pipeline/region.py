@@ -86,11 +86,22 @@ replays 175. Why: on Table_23372 the tabletop's back edge face is unlabeled in t
 drawer fronts a region had already overshot into. What a Refrigerator door misses is not a
 convex rim either: after one click (replay state 10) 866 of its 3,969 points are missed, 72% of
 them facing front, a median 1.56 spacings in front of the panel: a raised frame round the panel,
-which meets it at a concave step and so is cut off as a border. LIP takes it: the free points
-facing the region's way, 0.5 to LIP spacings in front of it and within LIP_REACH of it, in faces
-that end there (LIP_ENDS: a proud face going on past LIP_REACH is a frame or a neighbour; the
-door's IoU after one click 0.78 -> 0.92 without it, 0.94 with it). LIP 3: tuning set 7.77 ->
-7.77 (every shape's clicks the same), replays Refrigerator 168 -> 138, StorageFurniture 253 -> 252.
+which meets it at a concave step and so is cut off as a border. LIP takes it (`lip`): the free
+points facing the region's way, 0.5 to LIP spacings in front of it and within LIP_REACH of it, in
+faces that end there (LIP_ENDS: a proud face going on past LIP_REACH is a frame or a neighbour);
+that door's IoU after one click goes 0.78 -> 0.94. Measured at LIP 3, main -> LIP:
+- tuning set from nothing 7.77 -> 7.77 (every shape's clicks the same: no raised frames there);
+  held-out set 7.60 -> 7.65 (StorageFurniture_46120 +5 clicks on one door, Table_33457 +3,
+  Oven_101924 +1; its four Refrigerators unchanged);
+- store replays, 4+ stored: Refrigerator 168 -> 138 (Refrigerator_11709's states 34 -> 14 and
+  33 -> 23), StorageFurniture 253 -> 252, Oven 154 -> 154;
+- with LIP_OUTSIDE (drop proud faces lying mostly within the region's outline, a handle plate):
+  held-out 7.62, replays Refrigerator 156, StorageFurniture 253 (per point instead of per face:
+  159 / 253); without LIP_ENDS: tuning 7.79, Refrigerator 148, StorageFurniture 253.
+- `partslip bench region --points 300000 --graphs sampled --shapes 3` (without LIP_ENDS): median 12.8 -> 13.4 ms CPU
+  a click (demo Table 54 -> 55 clicks).
+So LIP stays off (0): it gains only where a store's proposals leave framed doors, and loses a
+few clicks from nothing on the held-out shapes.
 """
 
 from __future__ import annotations
@@ -140,7 +151,7 @@ LEARNED_CREASE = 0.15  # ... with a learned border affinity (hand x P(same)): le
 LIP = 0.0  # app.editing: a click's planar region takes the faces standing proud round it, facing its way, up to this many spacings in front (lip; 0: off)
 LIP_REACH = 6.0  # ... and this many spacings from it
 LIP_ENDS = True  # ... only faces that end within LIP_REACH (not a frame or a neighbour going on past it)
-LIP_OUTSIDE = True  # ... only outside the region's outline (its convex hull in its plane), not a handle plate on it
+LIP_OUTSIDE = False  # ... only outside the region's outline (its convex hull in its plane), not a handle plate on it
 LIP_PLANAR = 0.7  # ... where at least this share of the region faces along its main normal (|cos| > 0.9)
 MIN_ATOM = 5  # smaller pieces of a superpoint are specks, not atoms
 # Scans of more points than this get their region graph and levels on the superpoints' own voxel
@@ -484,8 +495,10 @@ def lip(xyz: np.ndarray, normal: np.ndarray, graph: PointGraph, mask: np.ndarray
         comp = connected_components(sparse.coo_matrix((np.ones(int(inner.sum())), (e[inner, 0], e[inner, 1])), shape=(len(mask), len(mask))), directed=False)[1][near]
         far = np.zeros(int(comp.max()) + 1)
         np.maximum.at(far, comp, d)
-        near, d = near[far[comp] <= reach], d[far[comp] <= reach]
-    near = near[d <= reach]
+        near, d, comp = near[far[comp] <= reach], d[far[comp] <= reach], comp[far[comp] <= reach]
+    else:
+        comp = np.arange(len(near))
+    near, comp = near[d <= reach], comp[d <= reach]
     if LIP_OUTSIDE and len(near):  # a frame lies round the region's outline; a handle plate on it lies within
         u = np.linalg.svd(np.eye(3) - np.outer(axis, axis))[0][:, :2]  # the region's plane
         try:
@@ -493,7 +506,9 @@ def lip(xyz: np.ndarray, normal: np.ndarray, graph: PointGraph, mask: np.ndarray
         except QhullError:
             return out
         inside = (hull.equations[:, :2] @ (x[near] @ u).T + hull.equations[:, 2:3] <= 0.5 * graph.spacing).all(axis=0)
-        near = near[~inside]
+        _, comp = np.unique(comp, return_inverse=True)
+        share = np.bincount(comp, inside) / np.bincount(comp)  # a face mostly within the outline is a plate on it
+        near = near[share[comp] <= 0.5]
     out[near] = True
     return out
 

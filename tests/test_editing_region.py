@@ -210,8 +210,8 @@ def test_a_further_click_on_a_too_big_atom_adds_only_what_lies_near_it():
 def lipped_door(width: int):
     """A door panel (front +z) with a raised frame round it, 2 grid steps proud and `width` steps
     wide: inner step walls facing the panel, outer walls down to a body plane behind (concave
-    crease there). Returns the scan, per-point face (0 panel, 1 step walls, 2 frame, 3 outer
-    walls, 4 body) and superpoints, one per face."""
+    crease there), and a handle plate on the panel. Returns the scan, per-point face (0 panel,
+    1 step walls, 2 frame, 3 outer walls, 4 body, 5 plate) and superpoints, one per face."""
     from test_region import H, _face
 
     ex, ey, ez = np.eye(3)
@@ -229,15 +229,17 @@ def lipped_door(width: int):
     body = _face([a - w - 10 * H, a - w - 10 * H, -2 * H], ex, ey, n + 20, n + 20, ez)
     lo, hi = a - w, b + w
     body_keep = ~((body[0][:, 0] > lo) & (body[0][:, 0] < hi) & (body[0][:, 1] > lo) & (body[0][:, 1] < hi))
-    faces = [parts, steps, [(frame[0][~inside(frame[0])], frame[1][~inside(frame[0])])], outer, [(body[0][body_keep], body[1][body_keep])]]
+    plate = [_face([a + 4 * H, a + 4 * H, 2 * H], ex, ey, 5, 8, ez)]  # a dark handle plate on the panel, as proud as the frame
+    faces = [parts, steps, [(frame[0][~inside(frame[0])], frame[1][~inside(frame[0])])], outer, [(body[0][body_keep], body[1][body_keep])], plate]
     xyz = np.concatenate([q for group in faces for q, _ in group])
     normal = np.concatenate([m for group in faces for _, m in group])
     face = np.concatenate([np.full(len(q), f) for f, group in enumerate(faces) for q, _ in group])
-    scan = make_scan(xyz, np.full((len(xyz), 3), 128, np.uint8), normal=normal)
+    rgb = np.where((face == 5)[:, None], 0, 255).astype(np.uint8).repeat(3, axis=1)  # a dark plate: its color border cuts it off
+    scan = make_scan(xyz, rgb, normal=normal)
     return scan, face, superpoints_of(scan, face)
 
 
-def test_a_click_on_a_door_panel_takes_its_raised_frame_but_not_a_frame_that_goes_on(monkeypatch):
+def test_a_click_on_a_door_panel_takes_its_raised_frame_but_not_a_plate_on_it_or_a_frame_that_goes_on(monkeypatch):
     from pipeline import region
 
     scan, face, sp = lipped_door(width=3)
@@ -248,9 +250,11 @@ def test_a_click_on_a_door_panel_takes_its_raised_frame_but_not_a_frame_that_goe
     alone = s.ins == s.region_click(click, part=0)
     assert iou(alone, face == 0) > 0.95 and (alone & frame).mean() < 0.05  # the concave step cuts the frame off
     monkeypatch.setattr(region, "LIP", 3.0)
+    monkeypatch.setattr(region, "LIP_OUTSIDE", True)
     s = EditSession(scan, sp, parts=("door",))
     got = s.ins == s.region_click(click, part=0)
     assert (got & frame).sum() > 0.95 * frame.sum() and not (got & (face == 4)).any()
+    assert not (got & (face == 5)).any()  # the plate lies within the panel's outline: not the panel's frame
     scan, face, sp = lipped_door(width=12)  # a proud frame wider than LIP_REACH: the cabinet's, not the panel's
     s = EditSession(scan, sp, parts=("door",))
     got = s.ins == s.region_click(int(seed_of(scan, face == 0)[0]), part=0)
