@@ -100,8 +100,13 @@ that door's IoU after one click goes 0.78 -> 0.94. Measured at LIP 3, main -> LI
   159 / 253); without LIP_ENDS: tuning 7.79, Refrigerator 148, StorageFurniture 253.
 - `partslip bench region --points 300000 --graphs sampled --shapes 3` (without LIP_ENDS): median 12.8 -> 13.4 ms CPU
   a click (demo Table 54 -> 55 clicks).
-So LIP stays off (0): it gains only where a store's proposals leave framed doors, and loses a
-few clicks from nothing on the held-out shapes.
+- the real judge, `partslip simulate --category Refrigerator --orders 2` (LIP 3, LIP_OUTSIDE off),
+  against main's orders 1-2 of the same shuffles: 4+ stored 6.46 -> 6.00 clicks per instance (168
+  -> 156 over 26), from nothing 7.46 -> 7.04 (358 -> 338 over 48); the gain is Refrigerator_11709
+  (with a store 34 / 33 -> 23 / 23, from nothing 32 -> 22), the loss Refrigerator_11846 (26 -> 32
+  in one order).
+So LIP stays off (0): it gains on framed doors (Refrigerator) and loses a few clicks from nothing
+on the held-out shapes, which have none.
 """
 
 from __future__ import annotations
