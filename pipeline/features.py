@@ -46,6 +46,27 @@ the scan's own regime: 58.1 / 55.0 / 54.5, with every variant row kept for it: 5
 Variant rows weighted x2 / x0.5: 58.4 / 54.0 / 53.6 and 58.6 / 54.9 / 52.7. None is past the
 one-seed noise (about 1.5). Granularity is not all of it: Bottle_3517's lid is cut into 52 pieces
 with estimated normals against 49 with the file's, and still falls from 82 to 60 IoU.
+Next session (h11c), the same three mIoU (main 58.3 / 54.5 / 54.4 over seeds 0 1 2, 58.5 / 54.5 /
+54.2 on seed 0), none kept. The cut's normals weighted 0.3 on scans with estimated normals
+(told by recomputing 200 points' PCA normals: the loader's all match to |cos| > 0.99999, a file's
+at most 93% even to 0.999, Box_100162; h11v's 0.999 / 90% test took 5 of the 129 dev scans' file
+normals for estimated ones):
+StorageFurniture_35059 540 -> 290 superpoints (file normals 199), Bottle_3615's lid 116 -> 75
+(31), oracle unchanged; 57.7 / 55.2 / 52.2 over 3 seeds (mAP50 50.5): no normals -2.5, but 10k
+falls 2.2 on every seed (-5.5) and canonical 0.6. Per shape (seed 0) Bottle's lid moves both ways
+(3615 59 -> 67, a8848 75 -> 85, 3517 61 -> 43: coarser neck pieces taken for lid). Weighted 0.5:
+57.7 / 54.2 / 52.9 (3 seeds), canonical and 10k down as much without the no-normals gain.
+The cut always on normals estimated from the points (the file's normals only as descriptors), so
+the no-normals copy is cut as the canonical one: canonical falls to 54.0 (55.5 with the 0.3
+weight; seed 0, not run further). The 10k cut is finer than the 50k one, not coarser: 1.25-1.6x
+the superpoints on the Bottle test shapes, the lids up to 2.6x (Bottle_3615: 77 against 31);
+reg 0.1 and 0.2 leave the 10k lid's count (77, 77), a merge size of 4 at 10k (SPARSE_MIN_SIZE 2)
+brings it to 48 but loses handles (StorageFurniture_45213's oracle 0.89 -> 0.85): 56.8 / 54.2 /
+51.7 (seed 0). Lid IoU per Bottle test shape (seed 0, canonical / no normals / 10k): 3517 82 / 61
+/ 86, 3615 96 / 59 / 80, 3763 73 / 74 / 73, 4084 100 / 99 / 82, 4427 99 / 98 / 97, 5861 67 / 75 /
+70, 6493 100 / 100 / 86, 8736 92 / 84 / 78, a8848 82 / 75 / 67: no normals loses on 3517 and 3615
+(3517 at a file-like count, 57 lid pieces against 49); 10k on five, missed lid (3615, 4084) as
+much as lid spread into the neck (6493, a8848).
 """
 
 from __future__ import annotations
