@@ -105,8 +105,9 @@ that door's IoU after one click goes 0.78 -> 0.94. Measured at LIP 3, main -> LI
   -> 156 over 26), from nothing 7.46 -> 7.04 (358 -> 338 over 48); the gain is Refrigerator_11709
   (with a store 34 / 33 -> 23 / 23, from nothing 32 -> 22), the loss Refrigerator_11846 (26 -> 32
   in one order).
-So LIP stays off (0): it gains on framed doors (Refrigerator) and loses a few clicks from nothing
-on the held-out shapes, which have none.
+Table replays (4+ stored) 672 -> 672. So LIP is on (3): it gains on framed doors (Refrigerator)
+and costs 8 clicks of about 1,240 from nothing on the held-out shapes; the acceptance run of the
+lead's final main measures it on all five categories (the closing note).
 """
 
 from __future__ import annotations
@@ -153,7 +154,7 @@ RINGS = 6  # point-level refinement reaches this many kNN hops from the atom-lev
 CREASE = 0.05  # point edges below this affinity split a superpoint into atoms
 BORDERS_IN = "both"  # a learned affinity sets the cut's capacities and the atoms ("both") or the atoms only ("atoms")
 LEARNED_CREASE = 0.15  # ... with a learned border affinity (hand x P(same)): leave-one-out on fused Table, best reachable IoU 0.77 at 0.05, 0.81 at 0.15, 0.80 at 0.3
-LIP = 0.0  # app.editing: a click's planar region takes the faces standing proud round it, facing its way, up to this many spacings in front (lip; 0: off)
+LIP = 3.0  # app.editing: a click's planar region takes the faces standing proud round it, facing its way, up to this many spacings in front (lip; 0: off)
 LIP_REACH = 6.0  # ... and this many spacings from it
 LIP_ENDS = True  # ... only faces that end within LIP_REACH (not a frame or a neighbour going on past it)
 LIP_OUTSIDE = False  # ... only outside the region's outline (its convex hull in its plane), not a handle plate on it
