@@ -78,8 +78,10 @@ def _hull_points(xyz: np.ndarray) -> np.ndarray:
         return xyz
 
 
-def moments(scan: Scan, sp: Superpoints) -> Moments:
-    """The rotation-free part of the descriptors (one pass over the points)."""
+def moments(scan: Scan, sp: Superpoints, hull: np.ndarray | None = None) -> Moments:
+    """The rotation-free part of the descriptors (one pass over the points). `hull`: the scan's
+    hull points when already known (`hull_points` of these same xyz: an input variant that only
+    changes the normals), since Qhull is a third of the moments' cost."""
     labels, s = sp.labels, sp.count
     xyz = scan.xyz.astype(np.float64)
     cnt = np.maximum(np.bincount(labels, minlength=s), 1).astype(np.float64)
@@ -89,11 +91,21 @@ def moments(scan: Scan, sp: Superpoints) -> Moments:
 
     mu = mean(xyz)
     local = xyz - mu[labels]
-    cov = mean(np.einsum("ni,nj->nij", local, local).reshape(-1, 9)).reshape(s, 3, 3)
+    # the 6 distinct products of the symmetric covariance (x*y is y*x exactly, so the same values
+    # as summing all 9, in 2/3 of the passes)
+    upper = [(i, j) for i in range(3) for j in range(i, 3)]
+    cov = np.empty((s, 3, 3))
+    for i, j in upper:
+        cov[:, i, j] = cov[:, j, i] = np.bincount(labels, weights=local[:, i] * local[:, j], minlength=s) / cnt
     normal = scan.normal.astype(np.float64)
     e = sp.edges.astype(np.int64)
     adj = sparse.coo_matrix((np.r_[cnt[e[:, 1]], cnt[e[:, 0]]], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(s, s)).tocsr()
-    return Moments(cnt, mu, cov, mean(normal), _hull_points(xyz), adj, scan.n)
+    return Moments(cnt, mu, cov, mean(normal), _hull_points(xyz) if hull is None else hull, adj, scan.n)
+
+
+def hull_points(scan: Scan) -> np.ndarray:
+    """(H, 3) float64 points whose bounding box is the scan's under any rotation (its convex hull's vertices)."""
+    return _hull_points(scan.xyz.astype(np.float64))
 
 
 def features(m: Moments, rot: np.ndarray | None = None, mirror: bool = False) -> np.ndarray:

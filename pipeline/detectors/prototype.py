@@ -34,7 +34,7 @@ from pipeline.detections import Detections
 from pipeline.detectors.base import Progress, Prompt
 from pipeline.errors import DetectorError
 from pipeline.ensemble import TRANSFER_SHAPES, blend, fit_gbm, fit_knn, members, size_prior
-from pipeline.features import Moments, features, moments
+from pipeline.features import Moments, features, hull_points, moments
 from pipeline.instances import LEAST, contact, edge_features, edge_samples, group, instance_targets, smallest_instances, typical_sizes
 from pipeline.segmentation import Segmentation
 from pipeline.transfer import shape_references
@@ -83,7 +83,7 @@ def _one_blas_thread():
         getattr(lib, names[1])(before)
 
 
-def shape_samples(shape: Scan, sp: Superpoints, parts: Sequence[str]) -> tuple[np.ndarray, ...]:
+def shape_samples(shape: Scan, sp: Superpoints, parts: Sequence[str], hull: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
     """Training rows of one labeled shape and its mirror: features, class (0 = other), weight;
     the shape's principal axes (for `orient`); and the edge rows (features, 1 = same instance)
     of `pipeline.instances`.
@@ -93,7 +93,7 @@ def shape_samples(shape: Scan, sp: Superpoints, parts: Sequence[str]) -> tuple[n
     confirmed mask (`pipeline.store.StoredScan.confirmed`), a superpoint mostly of unconfirmed
     points weighs UNCONFIRMED of a confirmed one when it carries a part (a proposal the user let
     stand) and nothing when it is "other" (the user may never have looked at it); its edges
-    teach no instance boundaries.
+    teach no instance boundaries. `hull`: the shape's hull points when known (`features.moments`).
     """
     sem = _remap(shape, parts)
     ins = np.asarray(shape.ins if shape.ins is not None else np.zeros(shape.n), np.int64)
@@ -102,7 +102,7 @@ def shape_samples(shape: Scan, sp: Superpoints, parts: Sequence[str]) -> tuple[n
     weight = np.sqrt(np.bincount(sp.labels, minlength=sp.count) / shape.n * 1000.0)
     sure = confirmed_superpoints(shape, sp)
     weight = weight * np.where(sure, 1.0, np.where(part >= 0, UNCONFIRMED, 0.0))
-    m = moments(shape, sp)
+    m = moments(shape, sp, hull)
     views = [features(m), features(m, mirror=True)]  # the mirror: parts are mostly symmetric
     edges = [edge_samples(v, sp, np.where(sure, part, -1), key, len(parts)) for v in views]
     return (
@@ -218,9 +218,10 @@ def cached_samples(shape: Scan, parts: Sequence[str], augment: bool = True) -> t
     if key in _SAMPLES:
         _SAMPLES.move_to_end(key)
         return _SAMPLES[key]
-    value = shape_samples(shape, shape_superpoints(shape), parts)
+    hull = hull_points(shape)  # once: the variant without normals has the same points, so the same hull
+    value = shape_samples(shape, shape_superpoints(shape), parts, hull)
     if augment:
-        rows = [shape_samples(v, sp, parts)[:3] for v, sp in variant_superpoints(shape)]
+        rows = [shape_samples(v, sp, parts, hull if v.xyz is shape.xyz else None)[:3] for v, sp in variant_superpoints(shape)]
         vx, vy, vw = (np.concatenate(a) for a in zip(*rows))
         keep = np.sort(np.random.default_rng(0).permutation(len(vy))[: int(VARIANT_SHARE * len(value[1]))])
         value = (np.concatenate([value[0], vx[keep]]), np.concatenate([value[1], vy[keep]]), np.concatenate([value[2], vw[keep]]), *value[3:])
@@ -532,28 +533,42 @@ class PrototypeDetector:
         lr, beta1, beta2, decay = 1e-2, 0.9, 0.999, 1e-4
         losses = []
         report_every = max(1, self.epochs // 20)  # the bar moves, and a stopping worker can stop here
+        # Every (rows, hidden) array lives in a buffer kept across epochs and is written in place
+        # (matmul's out=, in-place ufuncs): the same operations on the same values, so the fit is
+        # bit for bit what allocating new arrays each epoch gave, with fewer trips to memory.
+        rows, (wide0, wide1) = len(y), sizes[1:3]
+        h0, dh0, h1, dh1 = np.empty((rows, wide0)), np.empty((rows, wide0)), np.empty((rows, wide1)), np.empty((rows, wide1))
+        z, dz = np.empty((rows, classes)), np.empty((rows, classes))
+        mask0, mask1 = np.empty((rows, wide0), bool), np.empty((rows, wide1), bool)
+        grads = [np.empty_like(p) for p in params]
         for step in range(1, self.epochs + 1):
             if progress and step % report_every == 0:
                 progress(0.8 + 0.2 * step / (self.epochs + 1), f"fitting the classifier: epoch {step}/{self.epochs}")
             w0, b0, w1, b1, w2, b2 = params
-            # in place where it changes no value (the same operations, fewer (rows, hidden) temporaries: 15% faster)
-            h0 = xs @ w0.T
+            np.matmul(xs, w0.T, out=h0)
             h0 += b0
             np.maximum(h0, 0, out=h0)
-            h1 = h0 @ w1.T
+            np.matmul(h0, w1.T, out=h1)
             h1 += b1
             np.maximum(h1, 0, out=h1)
-            z = h1 @ w2.T
+            np.matmul(h1, w2.T, out=z)
             z += b2
             z -= z.max(axis=1, keepdims=True)
             logp = z - np.log(np.exp(z).sum(axis=1, keepdims=True))
             losses.append(float(-(wn[:, 0] * (onehot * logp).sum(axis=1)).sum()))
-            dz = (np.exp(logp) - onehot) * wn
-            dh1 = dz @ w2
-            dh1 *= h1 > 0
-            dh0 = dh1 @ w1
-            dh0 *= h0 > 0
-            grads = [dh0.T @ xs, dh0.sum(0), dh1.T @ h0, dh1.sum(0), dz.T @ h1, dz.sum(0)]
+            np.exp(logp, out=dz)
+            dz -= onehot
+            dz *= wn
+            np.matmul(dz, w2, out=dh1)
+            dh1 *= np.greater(h1, 0, out=mask1)
+            np.matmul(dh1, w1, out=dh0)
+            dh0 *= np.greater(h0, 0, out=mask0)
+            np.matmul(dh0.T, xs, out=grads[0])
+            np.add.reduce(dh0, axis=0, out=grads[1])
+            np.matmul(dh1.T, h0, out=grads[2])
+            np.add.reduce(dh1, axis=0, out=grads[3])
+            np.matmul(dz.T, h1, out=grads[4])
+            np.add.reduce(dz, axis=0, out=grads[5])
             for i, (p, g) in enumerate(zip(params, grads)):
                 g = g + decay * p  # torch.optim.Adam's (L2) weight decay
                 m1[i] = beta1 * m1[i] + (1 - beta1) * g
