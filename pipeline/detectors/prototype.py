@@ -454,6 +454,9 @@ class PrototypeDetector:
     # 1: also fit on each stored shape as scans without normals and with 10k points carry it
     # (`input_variants`).
     augment: int = 1
+    # 1: the MLP's fit computes its activations and gradients in float32 (parameters and Adam's
+    # moments stay float64); 0: all float64, as before (bit for bit). See `_fit`.
+    fit32: int = 1
 
     def tune(self, shapes: Sequence[Scan], parts: Sequence[str], progress: Progress | None = None) -> Prompt:
         """Fit the superpoint classifier on labeled shapes (class 0 = other, class j + 1 = parts[j])."""
@@ -517,17 +520,24 @@ class PrototypeDetector:
 
         Plain numpy: a few hundred superpoints need no autograd, and torch's per-op overhead made
         the same fit 5x slower on a busy 2-core machine.
+
+        `fit32`: the (rows, hidden) work in float32 halves the bytes each epoch moves and doubles
+        what a matmul does per instruction: on `bench detect`'s 16 StorageFurniture shapes (9072
+        rows) the fit took about 2.4 s CPU against 5.3 s in float64. The weights then differ from
+        the float64 fit's in their low bits, and so may a few labels (on those 9072 training rows
+        2 labels of 9072 differ).
         """
         rng = np.random.default_rng(self.seed)
         mu, sd = x.mean(axis=0), np.maximum(x.std(axis=0), 1e-4)
-        xs = ((x - mu) / sd).astype(np.float64)
+        dt = np.float32 if self.fit32 else np.float64
+        xs = ((x - mu) / sd).astype(dt)
         sizes = [x.shape[1], self.hidden, self.hidden, classes]
         params = []
         for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
             bound = 1.0 / np.sqrt(fan_in)  # torch.nn.Linear's default init
             params += [rng.uniform(-bound, bound, (fan_out, fan_in)), rng.uniform(-bound, bound, fan_out)]
-        onehot = np.eye(classes)[y]
-        wn = (w / w.mean())[:, None] / len(y)
+        onehot = np.eye(classes, dtype=dt)[y]
+        wn = ((w / w.mean())[:, None] / len(y)).astype(dt)
         m1 = [np.zeros_like(p) for p in params]
         m2 = [np.zeros_like(p) for p in params]
         lr, beta1, beta2, decay = 1e-2, 0.9, 0.999, 1e-4
@@ -537,14 +547,14 @@ class PrototypeDetector:
         # (matmul's out=, in-place ufuncs): the same operations on the same values, so the fit is
         # bit for bit what allocating new arrays each epoch gave, with fewer trips to memory.
         rows, (wide0, wide1) = len(y), sizes[1:3]
-        h0, dh0, h1, dh1 = np.empty((rows, wide0)), np.empty((rows, wide0)), np.empty((rows, wide1)), np.empty((rows, wide1))
-        z, dz = np.empty((rows, classes)), np.empty((rows, classes))
+        h0, dh0, h1, dh1 = np.empty((rows, wide0), dt), np.empty((rows, wide0), dt), np.empty((rows, wide1), dt), np.empty((rows, wide1), dt)
+        z, dz = np.empty((rows, classes), dt), np.empty((rows, classes), dt)
         mask0, mask1 = np.empty((rows, wide0), bool), np.empty((rows, wide1), bool)
-        grads = [np.empty_like(p) for p in params]
+        grads = [np.empty(p.shape, dt) for p in params]
         for step in range(1, self.epochs + 1):
             if progress and step % report_every == 0:
                 progress(0.8 + 0.2 * step / (self.epochs + 1), f"fitting the classifier: epoch {step}/{self.epochs}")
-            w0, b0, w1, b1, w2, b2 = params
+            w0, b0, w1, b1, w2, b2 = (p.astype(dt, copy=False) for p in params)  # float64: the parameters themselves
             np.matmul(xs, w0.T, out=h0)
             h0 += b0
             np.maximum(h0, 0, out=h0)
@@ -677,7 +687,7 @@ def from_spec(argument: str, allow_download: bool) -> PrototypeDetector:
     options: dict[str, int] = {}
     for item in filter(None, (a.strip() for a in argument.split(","))):
         key, _, value = item.partition("=")
-        if key not in ("hidden", "epochs", "seed", "edges", "augment") or not value.isdigit():
-            raise DetectorError(f"prototype:{argument}: unknown option {item!r}; use hidden=N, epochs=N, seed=N, edges=0|1 or augment=0|1")
+        if key not in ("hidden", "epochs", "seed", "edges", "augment", "fit32") or not value.isdigit():
+            raise DetectorError(f"prototype:{argument}: unknown option {item!r}; use hidden=N, epochs=N, seed=N, edges=0|1, augment=0|1 or fit32=0|1")
         options[key] = int(value)
     return PrototypeDetector(**options)
