@@ -223,3 +223,68 @@ def test_augmented_tuning_fits_the_variants_too():
     augmented = PrototypeDetector(epochs=20).tune(train, train[0].parts)
     assert augmented.meta["superpoints"] > plain.meta["superpoints"]
     assert from_spec("augment=0", False) == PrototypeDetector(augment=0)
+
+
+def _allocating_fit(x, y, w, classes, hidden=16, epochs=12, seed=0):
+    """The float64 fit as it was written before its buffers (new arrays every epoch): the reference
+    the buffered fit must equal bit for bit."""
+    rng = np.random.default_rng(seed)
+    mu, sd = x.mean(axis=0), np.maximum(x.std(axis=0), 1e-4)
+    xs = ((x - mu) / sd).astype(np.float64)
+    params = []
+    for fan_in, fan_out in zip([x.shape[1], hidden, hidden], [hidden, hidden, classes]):
+        bound = 1.0 / np.sqrt(fan_in)
+        params += [rng.uniform(-bound, bound, (fan_out, fan_in)), rng.uniform(-bound, bound, fan_out)]
+    onehot, wn = np.eye(classes)[y], (w / w.mean())[:, None] / len(y)
+    m1, m2 = [np.zeros_like(p) for p in params], [np.zeros_like(p) for p in params]
+    for step in range(1, epochs + 1):
+        w0, b0, w1, b1, w2, b2 = params
+        h0 = np.maximum(xs @ w0.T + b0, 0)
+        h1 = np.maximum(h0 @ w1.T + b1, 0)
+        z = h1 @ w2.T + b2
+        z = z - z.max(axis=1, keepdims=True)
+        logp = z - np.log(np.exp(z).sum(axis=1, keepdims=True))
+        dz = (np.exp(logp) - onehot) * wn
+        dh1 = dz @ w2 * (h1 > 0)
+        dh0 = dh1 @ w1 * (h0 > 0)
+        for i, (p, g) in enumerate(zip(params, [dh0.T @ xs, dh0.sum(0), dh1.T @ h0, dh1.sum(0), dz.T @ h1, dz.sum(0)])):
+            g = g + 1e-4 * p
+            m1[i] = 0.9 * m1[i] + 0.1 * g
+            m2[i] = 0.999 * m2[i] + (1 - 0.999) * g * g
+            p -= 1e-2 * (m1[i] / (1 - 0.9**step)) / (np.sqrt(m2[i] / (1 - 0.999**step)) + 1e-8)
+    return params
+
+
+def test_the_float64_fit_is_the_allocating_fit_bit_for_bit_and_float32_labels_alike():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(500, 7)).astype(np.float32)
+    y = (x[:, 0] > 0).astype(np.int64) + (x[:, 1] > 0.5)
+    w = rng.uniform(0.5, 2, 500).astype(np.float32)
+    tensors, _ = PrototypeDetector(hidden=16, epochs=12, fit32=0)._fit(x, y, w, 3)
+    for name, p in zip(("w0", "b0", "w1", "b1", "w2", "b2"), _allocating_fit(x, y, w, 3)):
+        np.testing.assert_array_equal(tensors[name], p.astype(np.float32), err_msg=name)
+    # float32: the same classifier to float tolerance (its labels on the training rows agree)
+    from pipeline.detectors.prototype import _forward
+
+    fit64, _ = PrototypeDetector(hidden=16, epochs=150, fit32=0)._fit(x, y, w, 3)
+    fit32, _ = PrototypeDetector(hidden=16, epochs=150)._fit(x, y, w, 3)
+    p64, p32 = _forward(fit64, x), _forward(fit32, x)
+    assert np.abs(p64 - p32).max() < 0.05 and (p64.argmax(1) == p32.argmax(1)).mean() > 0.99
+    assert fit32["w0"].dtype == np.float32 and from_spec("fit32=0", False) == PrototypeDetector(fit32=0)
+
+
+def test_moments_take_a_known_hull_and_sum_the_covariance_exactly():
+    from pipeline.features import _hull_points, hull_points, moments
+
+    shape = generate("Chair", seed=2, points=POINTS)
+    sp = compute_superpoints(shape)
+    m = moments(shape, sp)
+    xyz = shape.xyz.astype(np.float64)
+    local = xyz - m.mean[sp.labels]
+    full = np.einsum("ni,nj->nij", local, local).reshape(-1, 9)  # all 9 products, as before
+    cov = np.stack([np.bincount(sp.labels, weights=full[:, k], minlength=sp.count) for k in range(9)], axis=1) / m.count[:, None]
+    np.testing.assert_array_equal(m.cov, cov.reshape(-1, 3, 3))
+    np.testing.assert_array_equal(m.hull, _hull_points(xyz))
+    known = moments(replace(shape, normal=-shape.normal), sp, hull_points(shape))  # a variant with the same points
+    np.testing.assert_array_equal(known.hull, m.hull)
+    np.testing.assert_array_equal(known.normal, -m.normal)

@@ -551,6 +551,7 @@ class PrototypeDetector:
         z, dz = np.empty((rows, classes), dt), np.empty((rows, classes), dt)
         mask0, mask1 = np.empty((rows, wide0), bool), np.empty((rows, wide1), bool)
         grads = [np.empty(p.shape, dt) for p in params]
+        every = np.arange(rows)
         for step in range(1, self.epochs + 1):
             if progress and step % report_every == 0:
                 progress(0.8 + 0.2 * step / (self.epochs + 1), f"fitting the classifier: epoch {step}/{self.epochs}")
@@ -563,9 +564,15 @@ class PrototypeDetector:
             np.maximum(h1, 0, out=h1)
             np.matmul(h1, w2.T, out=z)
             z += b2
-            z -= z.max(axis=1, keepdims=True)
+            # the row maximum over the few class columns (exact, as z.max(axis=1), which reduces
+            # row by row and cost more than the exp), and the loss from the target's log-probability
+            # (the one-hot row sum adds only zeros to it)
+            top = z[:, 0].copy()
+            for c in range(1, classes):
+                np.maximum(top, z[:, c], out=top)
+            z -= top[:, None]
             logp = z - np.log(np.exp(z).sum(axis=1, keepdims=True))
-            losses.append(float(-(wn[:, 0] * (onehot * logp).sum(axis=1)).sum()))
+            losses.append(float(-(wn[:, 0] * logp[every, y]).sum()))
             np.exp(logp, out=dz)
             dz -= onehot
             dz *= wn
