@@ -523,9 +523,12 @@ class PrototypeDetector:
 
         `fit32`: the (rows, hidden) work in float32 halves the bytes each epoch moves and doubles
         what a matmul does per instruction: on `bench detect`'s 16 StorageFurniture shapes (9072
-        rows) the fit took about 2.4 s CPU against 5.3 s in float64. The weights then differ from
-        the float64 fit's in their low bits, and so may a few labels (on those 9072 training rows
-        2 labels of 9072 differ).
+        rows) the fit took 2.6 s CPU against 7.0 s in float64 (busy machine, interleaved), and the
+        cold tune from the store 5.4 s against 9.6 s. The weights differ from the float64 fit's
+        (2 of those 9072 training rows change label), so proposals can change. Dev split, K=8,
+        seeds 0 1 2 (`python -m tests.robustness`), mIoU / mAP50 float32 against float64:
+        canonical 58.5 / 50.1 against 58.3 / 50.3, no normals 54.4 / 51.6 against 54.5 / 51.7,
+        10k points 54.2 / 44.8 against 54.4 / 44.8: within the seeds' noise.
         """
         rng = np.random.default_rng(self.seed)
         mu, sd = x.mean(axis=0), np.maximum(x.std(axis=0), 1e-4)
