@@ -528,7 +528,8 @@ class PrototypeDetector:
         (2 of those 9072 training rows change label), so proposals can change. Dev split, K=8,
         seeds 0 1 2 (`python -m tests.robustness`), mIoU / mAP50 float32 against float64:
         canonical 58.5 / 50.1 against 58.3 / 50.3, no normals 54.4 / 51.6 against 54.5 / 51.7,
-        10k points 54.2 / 44.8 against 54.4 / 44.8: within the seeds' noise.
+        10k points 54.2 / 44.8 against 54.4 / 44.8: within the seeds' noise; K=1: the same numbers
+        on every kind and seed (canonical 51.9 / 48.8).
         """
         rng = np.random.default_rng(self.seed)
         mu, sd = x.mean(axis=0), np.maximum(x.std(axis=0), 1e-4)
