@@ -136,9 +136,10 @@ VARIANT_SHARE = 0.5  # variant rows kept (a seeded sample) per row of the shape'
 
 def input_variants(shape: Scan, normal: np.ndarray | None = None) -> list[Scan]:
     """The shape as other inputs carry it: without normals (the loader's estimated ones) and at
-    VARIANT_POINTS points (when it has at least twice as many). Their superpoints are finer
-    (noisy estimated normals: about 2.5x as many on StorageFurniture) or coarser (10k points:
-    about half as many) than the file's, and a classifier fitted on one granularity only lost
+    VARIANT_POINTS points (when it has at least twice as many). Their superpoints are finer than
+    the file's (noisy estimated normals: about 2.5x as many on StorageFurniture; 10k points:
+    1.25-1.6x as many on the dev split's Bottle test shapes, lids up to 2.6x, measured by h11c,
+    see pipeline/features.py), and a classifier fitted on one granularity only lost
     7-8 mIoU at K=8 on such copies of the test shapes. `normal`: the estimated normals, when
     kept (`variant_arrays`)."""
     from pipeline.scan import estimate_normals
