@@ -48,22 +48,20 @@ class History:
         return bool(self._redo)
 
     def undo(self) -> bool:
-        with self.lock:
-            if not self._undo:
-                return False
-            change = self._undo.pop()
-            self._redo.append(change)
-            self._put(change, forward=False)
-        self._changed()
-        return True
+        return self._step(self._undo, self._redo, forward=False)
 
     def redo(self) -> bool:
+        return self._step(self._redo, self._undo, forward=True)
+
+    def _step(self, source: list, target: list, forward: bool) -> bool:
+        """Move the newest change of `source` onto `target` and put its labels back (undo) or
+        again (redo); False when there is none."""
         with self.lock:
-            if not self._redo:
+            if not source:
                 return False
-            change = self._redo.pop()
-            self._undo.append(change)
-            self._put(change, forward=True)
+            change = source.pop()
+            target.append(change)
+            self._put(change, forward=forward)
         self._changed()
         return True
 
