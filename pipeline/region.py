@@ -478,16 +478,17 @@ def lip(xyz: np.ndarray, normal: np.ndarray, graph: PointGraph, mask: np.ndarray
     if np.mean(np.abs(n @ axis) > 0.9) < LIP_PLANAR:
         return out
     reach = LIP_REACH * graph.spacing
-    x = xyz.astype(np.float64)
-    lo, hi = x[idx].min(axis=0) - 2 * reach, x[idx].max(axis=0) + 2 * reach
-    near = np.flatnonzero(np.all((x >= lo) & (x <= hi), axis=1) & free & ~mask)
+    xi = xyz[idx].astype(np.float64)  # only the region's and the nearby points in float64: this runs on every click
+    lo, hi = xi.min(axis=0) - 2 * reach, xi.max(axis=0) + 2 * reach
+    near = np.flatnonzero(np.all((xyz >= lo) & (xyz <= hi), axis=1) & free & ~mask)
     near = near[np.abs(normal[near].astype(np.float64) @ axis) > 0.9]
     if not len(near):
         return out
-    d, j = cKDTree(x[idx]).query(x[near], distance_upper_bound=2 * reach)
+    xn = xyz[near].astype(np.float64)
+    d, j = cKDTree(xi).query(xn, distance_upper_bound=2 * reach)
     ok = np.isfinite(d)
-    near, j, d = near[ok], j[ok], d[ok]
-    h = -np.einsum("ij,ij->i", x[near] - x[idx[j]], normal[idx[j]].astype(np.float64)) / graph.spacing
+    near, j, d, xn = near[ok], j[ok], d[ok], xn[ok]
+    h = -np.einsum("ij,ij->i", xn - xi[j], normal[idx[j]].astype(np.float64)) / graph.spacing
     same = np.einsum("ij,ij->i", normal[near].astype(np.float64), normal[idx[j]].astype(np.float64)) > 0.9
     keep = same & (h <= -0.5) & (h >= -LIP)
     near, d = near[keep], d[keep]
@@ -508,10 +509,10 @@ def lip(xyz: np.ndarray, normal: np.ndarray, graph: PointGraph, mask: np.ndarray
     if LIP_OUTSIDE and len(near):  # a frame lies round the region's outline; a handle plate on it lies within
         u = np.linalg.svd(np.eye(3) - np.outer(axis, axis))[0][:, :2]  # the region's plane
         try:
-            hull = ConvexHull(x[idx] @ u)
+            hull = ConvexHull(xi @ u)
         except QhullError:
             return out
-        inside = (hull.equations[:, :2] @ (x[near] @ u).T + hull.equations[:, 2:3] <= 0.5 * graph.spacing).all(axis=0)
+        inside = (hull.equations[:, :2] @ (xyz[near].astype(np.float64) @ u).T + hull.equations[:, 2:3] <= 0.5 * graph.spacing).all(axis=0)
         _, comp = np.unique(comp, return_inverse=True)
         share = np.bincount(comp, inside) / np.bincount(comp)  # a face mostly within the outline is a plate on it
         near = near[share[comp] <= 0.5]
