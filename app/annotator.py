@@ -10,6 +10,14 @@ FRESH_BELOW; a worse one is left beside it ("New instance", then the click start
 it: the UI's ClientView.fresh). Proposed instances that match no ground-truth instance are then
 unlabeled with the Remove tool, one click each (they would teach the store a wrong part). As in
 AGILE3D, clicks on the scene count; panel presses (a part, New instance, a tool) do not.
+
+One panel press does count: "Label copies" (`EditSession.repeat`, pipeline.repeats). When the
+first ground-truth instance of a part is done (IoU reached or MAX_CLICKS spent) and the ground
+truth holds more instances of that part, the annotator presses it once, and that press is counted
+as one click (conservative: it is one more action than a part choice). The copies it makes are
+then continued like proposals by the part's later instances; a copy that matches nothing is
+removed as junk (one click each), and one that took another part's points costs clicks there.
+Only the choice to press reads the ground truth; what the press does does not.
 """
 
 from __future__ import annotations
@@ -27,6 +35,8 @@ THRESHOLDS = (0.8, 0.85, 0.9)
 JUNK_CLICKS = 3  # negative clicks spent at most on a proposed instance that matches nothing
 JUNK_MIN = 0.002  # a proposed instance under this share of the points is not worth a click
 FRESH_BELOW = 0.5  # a proposed instance this far off (IoU) is not continued: the instance starts fresh
+COPIES = True  # press "Label copies" after the first instance of a part that has more
+COPIES_DONE = False  # press only when that first instance reached the target IoU (not when capped)
 JUNK_MODE = "remove"  # "negative": Ctrl-clicks on a junk instance; "remove": the Remove tool (one click)
 
 
@@ -39,6 +49,7 @@ class Outcome:
     noc: dict[float, list[int]] = field(default_factory=lambda: {t: [] for t in THRESHOLDS})
     iou1: list[float] = field(default_factory=list)  # IoU after the instance's first click (or none needed)
     final_iou: list[float] = field(default_factory=list)
+    presses: int = 0  # "Label copies" presses (each counted in clicks and in its instance's clicks)
 
 
 def annotate_regions(session, gt_sem: np.ndarray, gt_ins: np.ndarray, edges: np.ndarray, target: float = TARGET_IOU) -> Outcome:
@@ -48,9 +59,12 @@ def annotate_regions(session, gt_sem: np.ndarray, gt_ins: np.ndarray, edges: np.
     count = int(gt_ins.max()) + 1 if gt_ins.size else 0
     sizes = np.bincount(gt_ins[gt_ins >= 0], minlength=count)
     claimed: set[int] = set()
+    pressed: set[int] = set()
+    done: set[int] = set()  # ground-truth instances already labeled
     for g in np.argsort(-sizes, kind="stable"):
         truth = gt_ins == g
         part = int(gt_sem[truth][0])
+        done.add(int(g))
         instance = _best_instance(session, truth, part, claimed)
         ious = [_iou(session.ins == instance, truth) if instance is not None else 0.0]
         if instance is not None and ious[0] < FRESH_BELOW:
@@ -64,12 +78,17 @@ def annotate_regions(session, gt_sem: np.ndarray, gt_ins: np.ndarray, edges: np.
         if instance is not None:
             claimed.add(int(instance))
         clicks = len(ious) - 1
+        if COPIES and instance is not None and part not in pressed and (ious[-1] >= target or not COPIES_DONE) and _unfinished(session, gt_sem, gt_ins, part, done, claimed, target):
+            pressed.add(part)
+            session.repeat(int(instance))  # "Label copies": one press, counted as one click
+            clicks += 1
+            out.presses += 1
         out.clicks += clicks
         out.instance_clicks.append(clicks)
         for t in THRESHOLDS:
             reached = [k for k, v in enumerate(ious) if v >= t]
             out.noc[t].append(reached[0] if reached else MAX_CLICKS)
-        out.iou1.append(round(float(ious[min(1, clicks)]), 4))
+        out.iou1.append(round(float(ious[min(1, len(ious) - 1)]), 4))
         out.final_iou.append(round(float(ious[-1]), 4))
     # the instances no ground truth claimed: remove them (negative clicks on each)
     for junk in sorted(set(np.unique(session.ins[session.ins >= 0]).tolist()) - claimed):
@@ -130,6 +149,17 @@ def _farthest(xyz: np.ndarray, edges: np.ndarray, inside: np.ndarray, outside: n
             best_k = first if top > best else min(best_k, first)
             best = top
     return best_k
+
+
+def _unfinished(session, gt_sem, gt_ins, part: int, done: set[int], claimed: set[int], target: float) -> bool:
+    """Whether a ground-truth instance of `part` not yet labeled is under `target` IoU with every
+    unclaimed instance (the annotator's choice to press "Label copies": it may read the truth)."""
+    for g in set(np.unique(gt_ins[(gt_sem == part) & (gt_ins >= 0)]).tolist()) - done:
+        truth = gt_ins == g
+        best = _best_instance(session, truth, part, claimed)
+        if best is None or _iou(session.ins == best, truth) < target:
+            return True
+    return False
 
 
 def _best_instance(session, truth: np.ndarray, part: int, claimed: set[int]) -> int | None:

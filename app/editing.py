@@ -23,6 +23,7 @@ from pipeline.scan import Scan
 from pipeline.segmentation import Segmentation
 from pipeline.region import RegionCache, compute_levels, negative_region, part_logodds, positive_region
 from pipeline.region import region as region_of
+from pipeline.repeats import find_copies
 import pipeline.region as region_mod
 from pipeline.superpoints import Superpoints
 
@@ -220,6 +221,31 @@ class EditSession(History):
             seeds[instance] = Seeds(pos, neg, old.base, price, np.flatnonzero(removed > 0), np.flatnonzero(removed < 0))
             self._apply("region", idx, sem_new, ins_new, seeds=seeds)
             return int(instance)
+
+    def repeat(self, instance: int) -> list[int]:
+        """"Label copies": the places where the instance's geometry repeats (pipeline.repeats)
+        become new instances of its part, in one undo step; returns their ids ([] for none).
+        Copies take free points only: unlabeled ones and those of proposals not yet confirmed.
+        Each copy keeps its points as a proposal's base, so region clicks on it continue it."""
+        with self.lock:
+            held = self.ins == instance if instance is not None and instance >= 0 else np.zeros(self.scan.n, bool)
+            if not held.any():
+                return []
+            part = int(self.sem[held][0])
+            free = ((self.ins < 0) | ~self.confirmed) & ~held
+            copies = find_copies(self.scan.xyz, self.scan.normal, held, free)
+            if not copies:
+                return []
+            first = self._new_instance()
+            ids = list(range(first, first + len(copies)))
+            idx = np.flatnonzero(np.any(copies, axis=0))
+            ins_new = np.full(len(idx), -1, np.int32)
+            seeds = dict(self.seeds)
+            for i, copy in zip(ids, copies):
+                ins_new[copy[idx]] = i
+                seeds[i] = Seeds(base=np.flatnonzero(copy))
+            self._apply("repeat", idx, np.full(len(idx), part, np.int32), ins_new, seeds=seeds)
+            return ids
 
     def erase(self, superpoint_ids: Sequence[int] | np.ndarray) -> None:
         with self.lock:

@@ -1,0 +1,231 @@
+"""Find the copies of a labeled part in the same scan ("Label copies").
+
+CAD objects repeat their parts: four legs, mirrored doors, rows of drawers, oven knobs. Once one
+instance is labeled, its copies are the places where the same geometry occurs again, translated
+and turned about an axis or mirrored. The scans are axis-aligned, so the turns tried are the 48
+signed axis permutations (rotations and mirrors; no axis is assumed up).
+
+For each turn R, translations t = q - R p are Hough-voted over pairs of a template point p and a
+free scan point q whose normals agree; the peaks are refined by translation-only ICP and scored
+by the share of template points with a free scan point within NEAR spacings and an agreeing
+normal. A copy's points are the free points within NEAR of the placed template (with agreeing
+normals). Two guards keep false copies out:
+- size: the copy holds SIZE times the template's points or it is not one;
+- context: a flat part matches anywhere on a larger flat panel. A placement whose border runs on
+  smoothly into coplanar free points, where the template's border does not, is no copy (CONTEXT).
+Plain numpy and scipy's cKDTree: open3d's registration refines one pose at a time, and here
+hundreds of candidate poses are scored at once.
+"""
+
+from __future__ import annotations
+
+from itertools import permutations, product
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+NEAR = 2.5  # spacings: a template point is covered by a scan point this near
+AGREE = 0.8  # cos: normals agree
+COVER = 0.85  # share of template points covered for a copy
+SIZE = (0.7, 1.4)  # copy points / template points
+APART = 0.3  # boxes of two copies (or a copy and the template) overlap at most this much
+FILL = 0.15  # a copy may fill its box this much less than the template fills its own
+CONTEXT = 0.3  # a copy's border may run on smoothly this much more often than the template's
+TEMPLATE = 300  # template points scored
+ANCHORS = 40  # template points that vote
+SAMPLE = 4000  # free points that vote
+PEAKS = 12  # vote peaks refined per turn
+WORK = 60_000  # free points searched at most (a larger scan is subsampled for the search)
+EDGE = 0.9  # a point whose neighbours' mean normal is shorter than this lies on an edge or corner
+MATCH = 0.15  # two points' neighbourhood mean normals this close (after the turn) may correspond
+MIN_POINTS = 20  # a smaller instance has no reliable shape
+
+
+def turns() -> np.ndarray:
+    """(48, 3, 3): every signed axis permutation, the identity first."""
+    out = []
+    for perm in permutations(range(3)):
+        for signs in product((1, -1), repeat=3):
+            m = np.zeros((3, 3))
+            m[np.arange(3), perm] = signs
+            out.append(m)
+    return np.array(out)
+
+
+TURNS = turns()
+
+
+def estimate_spacing(xyz: np.ndarray, sample: int = 2000, seed: int = 0) -> float:
+    """Median distance from a point to its nearest neighbour (on a sample of the points)."""
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(xyz), min(sample, len(xyz)), replace=False)
+    d = cKDTree(xyz).query(xyz[pick], k=2)[0][:, 1]
+    return float(np.median(d)) or 1e-3
+
+
+def find_copies(
+    xyz: np.ndarray,
+    normal: np.ndarray,
+    mask: np.ndarray,
+    free: np.ndarray,
+    spacing: float | None = None,
+    seed: int = 0,
+) -> list[np.ndarray]:
+    """Boolean point masks, one per copy of the `mask` points found among the `free` points; the
+    copies overlap neither `mask` nor each other, best first."""
+    xyz = np.asarray(xyz, np.float64)
+    normal = np.asarray(normal, np.float64)
+    mask = np.asarray(mask, bool)
+    free = np.asarray(free, bool) & ~mask
+    if mask.sum() < MIN_POINTS or free.sum() < MIN_POINTS:
+        return []
+    rng = np.random.default_rng(seed)
+    spacing = float(spacing) if spacing else estimate_spacing(xyz, seed=seed)
+    near = NEAR * spacing
+    inst = np.flatnonzero(mask)
+    tpl = inst if len(inst) <= TEMPLATE else rng.choice(inst, TEMPLATE, replace=False)
+    center = xyz[inst].mean(axis=0)
+    p, pn = xyz[tpl] - center, normal[tpl]
+    pool = np.flatnonzero(free)
+    work = pool if len(pool) <= WORK else rng.choice(pool, WORK, replace=False)
+    work_spacing = spacing * np.sqrt(len(pool) / len(work))  # the subsample's own spacing (surface)
+    tree = cKDTree(xyz[work])
+    rate = len(work) / len(pool)  # the template's signature from its own points, as dense as the search's
+    own = inst if rate >= 1 else rng.choice(inst, max(int(rate * len(inst)), min(len(inst), 16)), replace=False)
+    shape_p = _mean_normals(cKDTree(xyz[own]), normal[own], xyz[tpl])
+    edgy = np.flatnonzero(np.linalg.norm(shape_p, axis=1) < EDGE)  # anchors on edges and corners vote
+    if len(edgy) < 5:
+        edgy = np.arange(len(tpl))
+    anchors = rng.choice(edgy, min(ANCHORS, len(edgy)), replace=False)
+    vote = work if len(work) <= 4 * SAMPLE else rng.choice(work, 4 * SAMPLE, replace=False)
+    shape_q = _mean_normals(tree, normal[work], xyz[vote])
+    keep = np.linalg.norm(shape_q, axis=1) < EDGE
+    vote, shape_q = vote[keep], shape_q[keep]
+    if len(vote) > SAMPLE:
+        pick = rng.choice(len(vote), SAMPLE, replace=False)
+        vote, shape_q = vote[pick], shape_q[pick]
+    q = xyz[vote]
+    bin_size = max(2.0 * spacing * np.sqrt(len(pool) / max(len(vote), 1)), 2 * near)
+    candidates = []  # (score, turn, t)
+    for k, turn in enumerate(TURNS):
+        pa, sa = p[anchors] @ turn.T, shape_p[anchors] @ turn.T
+        a, b = np.nonzero(np.linalg.norm(sa[:, None] - shape_q[None], axis=2) < MATCH)
+        if not len(a):
+            continue
+        cell = np.floor((q[b] - pa[a]) / bin_size).astype(np.int64)
+        keys = np.unique(np.column_stack([a, cell]), axis=0)[:, 1:]  # one vote per anchor and cell
+        keys, counts = np.unique(keys, axis=0, return_counts=True)
+        for j in np.argsort(-counts)[:PEAKS]:
+            if counts[j] < max(3, 0.2 * len(anchors)):
+                break
+            t0 = (keys[j] + 0.5) * bin_size
+            t1, score = _refine(tree, xyz[work], normal[work], p @ turn.T, pn @ turn.T, t0, near, work_spacing)
+            if score >= COVER:
+                candidates.append((score, k, t1))
+    return _accept(xyz, normal, mask, free, inst, candidates, spacing, near)
+
+
+def _mean_normals(tree, normals, at, k: int = 16) -> np.ndarray:
+    """The mean normal of each point's k nearest searched points: a unit vector on a flat face,
+    shorter on an edge or corner, and it turns with the part (a rotation-equivariant signature)."""
+    j = tree.query(at, k=min(k, tree.n))[1]
+    return normals[j].mean(axis=1)
+
+
+def _refine(tree, wx, wn, p, pn, t, near, work_spacing, steps: int = 4):
+    """Translation-only ICP from `t`; returns (t, share of template points covered)."""
+    reach = max(3 * near, 2 * work_spacing)
+    for _ in range(steps):
+        d, j = tree.query(p + t, distance_upper_bound=reach)
+        ok = np.isfinite(d)
+        ok[ok] &= np.einsum("ij,ij->i", wn[j[ok]], pn[ok]) > AGREE
+        if ok.sum() < 0.3 * len(p):
+            return t, 0.0
+        t = t + _plane_step(wx[j[ok]] - (p[ok] + t), wn[j[ok]])
+        reach = max(near, work_spacing)
+    d, j = tree.query(p + t, distance_upper_bound=max(near, work_spacing * NEAR))
+    ok = np.isfinite(d)
+    ok[ok] &= np.einsum("ij,ij->i", wn[j[ok]], pn[ok]) > AGREE
+    return t, float(ok.mean())
+
+
+def _plane_step(residual: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """The translation that best closes point-to-plane residuals (a long part slides along its
+    axis under point-to-point matching; its end faces pin it here)."""
+    a = np.einsum("ij,ik->jk", normals, normals)
+    b = np.einsum("ij,ik,ik->j", normals, normals, residual)
+    return np.linalg.solve(a + 1e-3 * np.trace(a) * np.eye(3), b)
+
+
+def _accept(xyz, normal, mask, free, inst, candidates, spacing, near) -> list[np.ndarray]:
+    """The copy masks of the candidates that pass the size and context guards, greedily best first."""
+    base = inst if len(inst) <= 5000 else inst[:: len(inst) // 5000 + 1]
+    center = xyz[inst].mean(axis=0)
+    own = _continuation(xyz, normal, mask, spacing)
+    own_fill = _fill(xyz, mask, xyz[inst].min(axis=0), xyz[inst].max(axis=0))
+    taken = mask.copy()
+    boxes = [(xyz[inst].min(axis=0) - near, xyz[inst].max(axis=0) + near)]  # the template's, then each copy's
+    copies: list[np.ndarray] = []
+    for score, k, t in sorted(candidates, key=lambda c: -c[0]):
+        placed = (xyz[base] - center) @ TURNS[k].T + t
+        placed_n = normal[base] @ TURNS[k].T
+        lo, hi = placed.min(axis=0) - near, placed.max(axis=0) + near
+        box = np.flatnonzero(free & ~taken & np.all((xyz >= lo) & (xyz <= hi), axis=1))
+        if not len(box) or any(_overlap((lo, hi), other) > APART for other in boxes):
+            continue
+        d, j = cKDTree(placed).query(xyz[box], k=4, distance_upper_bound=near)
+        hit = np.isfinite(d)
+        agree = np.einsum("ij,ikj->ik", normal[box], placed_n[np.minimum(j, len(placed) - 1)]) > AGREE
+        ok = np.any(hit & agree, axis=1)
+        copy = np.zeros(len(xyz), bool)
+        copy[box[ok]] = True
+        if not SIZE[0] <= copy.sum() / len(inst) <= SIZE[1]:
+            continue
+        if _fill(xyz, copy, lo + near, hi - near) < own_fill - FILL:
+            continue
+        if _continuation(xyz, normal, copy, spacing, free & ~taken) > own + CONTEXT:
+            continue
+        copies.append(copy)
+        boxes.append((lo, hi))
+        taken |= copy
+    return copies
+
+
+def _overlap(a, b) -> float:
+    """Shared volume of two boxes (lo, hi) over the smaller one's: two copies of a solid part do
+    not occupy the same space (a drawer does not repeat as its own housing)."""
+    side = np.clip(np.minimum(a[1], b[1]) - np.maximum(a[0], b[0]), 0, None)
+    return float(np.prod(side) / min(np.prod(a[1] - a[0]), np.prod(b[1] - b[0])))
+
+
+def _fill(xyz, mask, lo, hi) -> float:
+    """Share of the scan's points inside the box [lo, hi] that belong to the region: a copy fills
+    its box as the template fills its own (a drawer "matched" inside a tabletop does not)."""
+    inside = np.all((xyz >= lo) & (xyz <= hi), axis=1)
+    return float(mask[inside].mean()) if inside.any() else 0.0
+
+
+def _continuation(xyz, normal, mask, spacing, around=None, sample: int = 300) -> float:
+    """Share of a region's border points whose surface runs on past the border: a point outside
+    the region (among `around`, default all) within 2 spacings, on the same plane, facing the same way."""
+    inside = np.flatnonzero(mask)
+    out = np.flatnonzero(~mask if around is None else around & ~mask)
+    if not len(out):
+        return 0.0
+    tree = cKDTree(xyz[out])
+    d, j = tree.query(xyz[inside], distance_upper_bound=2 * spacing)
+    border = np.isfinite(d)
+    if not border.any():
+        return 0.0
+    pts = inside[border]
+    if len(pts) > sample:
+        pts = pts[:: len(pts) // sample + 1]
+    hits = tree.query_ball_point(xyz[pts], 2 * spacing)
+    runs = 0
+    for p, h in zip(pts, hits):
+        if not h:
+            continue
+        o = out[np.asarray(h)]
+        flat = np.abs((xyz[o] - xyz[p]) @ normal[p]) < 0.3 * spacing
+        runs += bool(np.any(flat & (normal[o] @ normal[p] > 0.95)))
+    return runs / len(pts)
