@@ -161,8 +161,9 @@ def _accept(xyz, normal, mask, free, inst, candidates, spacing, near) -> list[np
     """The copy masks of the candidates that pass the size and context guards, greedily best first."""
     base = inst if len(inst) <= 5000 else inst[:: len(inst) // 5000 + 1]
     center = xyz[inst].mean(axis=0)
-    own = _continuation(xyz, normal, mask, spacing)
-    own_fill = _fill(xyz, mask, xyz[inst].min(axis=0), xyz[inst].max(axis=0))
+    own_box = xyz[inst].min(axis=0), xyz[inst].max(axis=0)
+    own = _continuation(xyz, normal, mask, spacing, *own_box)
+    own_fill = _fill(xyz, mask, *own_box)
     taken = mask.copy()
     boxes = [(xyz[inst].min(axis=0) - near, xyz[inst].max(axis=0) + near)]  # the template's, then each copy's
     copies: list[np.ndarray] = []
@@ -183,7 +184,7 @@ def _accept(xyz, normal, mask, free, inst, candidates, spacing, near) -> list[np
             continue
         if _fill(xyz, copy, lo + near, hi - near) < own_fill - FILL:
             continue
-        if _continuation(xyz, normal, copy, spacing, free & ~taken) > own + CONTEXT:
+        if _continuation(xyz, normal, copy, spacing, lo + near, hi - near) > own + CONTEXT:
             continue
         copies.append(copy)
         boxes.append((lo, hi))
@@ -205,27 +206,27 @@ def _fill(xyz, mask, lo, hi) -> float:
     return float(mask[inside].mean()) if inside.any() else 0.0
 
 
-def _continuation(xyz, normal, mask, spacing, around=None, sample: int = 300) -> float:
-    """Share of a region's border points whose surface runs on past the border: a point outside
-    the region (among `around`, default all) within 2 spacings, on the same plane, facing the same way."""
+def _continuation(xyz, normal, mask, spacing, lo, hi, sample: int = 300) -> float:
+    """Share of a region's border points whose surface runs on past its box [lo, hi]: a point
+    outside the box within NEAR spacings, on the same plane and facing the same way. (Outside the
+    box, not just outside the region: a copy that missed a few of its own points must not count
+    them as a surface running on.)"""
+    reach = NEAR * spacing
     inside = np.flatnonzero(mask)
-    out = np.flatnonzero(~mask if around is None else around & ~mask)
-    if not len(out):
+    out = np.flatnonzero(~np.all((xyz >= lo - 0.5 * spacing) & (xyz <= hi + 0.5 * spacing), axis=1))
+    if not len(out) or not len(inside):
         return 0.0
     tree = cKDTree(xyz[out])
-    d, j = tree.query(xyz[inside], distance_upper_bound=2 * spacing)
+    d, _ = tree.query(xyz[inside], distance_upper_bound=reach)
     border = np.isfinite(d)
     if not border.any():
         return 0.0
     pts = inside[border]
     if len(pts) > sample:
         pts = pts[:: len(pts) // sample + 1]
-    hits = tree.query_ball_point(xyz[pts], 2 * spacing)
     runs = 0
-    for p, h in zip(pts, hits):
-        if not h:
-            continue
-        o = out[np.asarray(h)]
+    for p, h in zip(pts, tree.query_ball_point(xyz[pts], reach)):
+        o = out[np.asarray(h, np.int64)]
         flat = np.abs((xyz[o] - xyz[p]) @ normal[p]) < 0.3 * spacing
         runs += bool(np.any(flat & (normal[o] @ normal[p] > 0.95)))
     return runs / len(pts)

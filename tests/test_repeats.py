@@ -1,0 +1,144 @@
+"""Label copies (pipeline.repeats, EditSession.repeat) on hand-made CAD-like scenes: a top on four
+identical legs, a mirrored pair of doors with handles, a plain panel that must not "repeat" a
+door-sized rectangle."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.editing import EditSession
+from pipeline.repeats import TURNS, find_copies
+from pipeline.scan import make_scan
+from pipeline.superpoints import Superpoints
+
+STEP = 0.01  # about one point per STEP² of surface
+
+
+def box(lo, hi, rng, skip=()) -> tuple[np.ndarray, np.ndarray]:
+    """Points and outward normals sampled on the faces of an axis-aligned box (faces in `skip`,
+    as (axis, side), left out: a face glued to another part)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    pts, nrm = [], []
+    for axis in range(3):
+        for side in (0, 1):
+            if (axis, side) in skip:
+                continue
+            other = [a for a in range(3) if a != axis]
+            area = np.prod(hi[other] - lo[other])
+            n = max(int(area / STEP**2), 4)
+            p = lo + rng.random((n, 3)) * (hi - lo)
+            p[:, axis] = hi[axis] if side else lo[axis]
+            normal = np.zeros((n, 3))
+            normal[:, axis] = 1.0 if side else -1.0
+            pts.append(p)
+            nrm.append(normal)
+    return np.concatenate(pts), np.concatenate(nrm)
+
+
+def scene(parts: list[tuple[np.ndarray, np.ndarray]]):
+    xyz = np.concatenate([p for p, _ in parts])
+    normal = np.concatenate([n for _, n in parts])
+    label = np.concatenate([np.full(len(p), k) for k, (p, _) in enumerate(parts)])
+    return xyz, normal, label
+
+
+def iou(a, b) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+@pytest.fixture(scope="module")
+def table():
+    """Label 0: the top; 1-4: legs (their top faces glued under it)."""
+    rng = np.random.default_rng(1)
+    parts = [box((-0.5, 0.5, -0.3), (0.5, 0.56, 0.3), rng)]
+    for x, z in ((-0.45, -0.25), (0.4, -0.25), (-0.45, 0.2), (0.4, 0.2)):
+        parts.append(box((x, 0.0, z), (x + 0.05, 0.5, z + 0.05), rng, skip={(1, 1)}))
+    return scene(parts)
+
+
+@pytest.fixture(scope="module")
+def doors():
+    """Label 0, 1: two doors; 2: the left door's handle near its inner edge, high up; 3: the right
+    door's, mirrored (so only the x mirror maps one door with its handle onto the other)."""
+    rng = np.random.default_rng(2)
+    left = box((-0.32, 0.0, 0.0), (-0.02, 0.6, 0.03), rng)
+    right = box((0.02, 0.0, 0.0), (0.32, 0.6, 0.03), rng)
+    h_left = box((-0.08, 0.4, 0.03), (-0.06, 0.52, 0.06), rng, skip={(2, 0)})
+    h_right = box((0.06, 0.4, 0.03), (0.08, 0.52, 0.06), rng, skip={(2, 0)})
+    return scene([left, right, h_left, h_right])
+
+
+def test_the_turns_are_the_48_signed_axis_permutations():
+    assert len(TURNS) == 48 and len({t.tobytes() for t in TURNS}) == 48
+    assert np.allclose(TURNS[0], np.eye(3))
+    assert all(np.allclose(t @ t.T, np.eye(3)) for t in TURNS)
+    assert sorted(np.round(np.linalg.det(TURNS)).tolist()) == [-1.0] * 24 + [1.0] * 24
+
+
+def test_one_leg_finds_the_other_three(table):
+    xyz, normal, label = table
+    copies = find_copies(xyz, normal, label == 1, label != 1)
+    assert len(copies) == 3
+    found = sorted(max(range(2, 5), key=lambda k: iou(c, label == k)) for c in copies)
+    assert found == [2, 3, 4]
+    assert all(max(iou(c, label == k) for k in range(2, 5)) >= 0.9 for c in copies)
+    assert not any(c[label == 1].any() for c in copies)  # never the template's own points
+    assert not np.any(np.sum(copies, axis=0) > 1)  # nor each other's
+
+
+def test_a_door_with_its_handle_finds_its_mirror_image(doors):
+    xyz, normal, label = doors
+    template = (label == 0) | (label == 2)
+    copies = find_copies(xyz, normal, template, ~template)
+    assert len(copies) == 1
+    assert iou(copies[0], (label == 1) | (label == 3)) >= 0.9
+
+
+def test_a_door_sized_rectangle_on_a_plain_panel_is_not_repeated():
+    rng = np.random.default_rng(3)
+    xyz, normal = box((-0.6, 0.0, 0.0), (0.6, 0.8, 0.03), rng)
+    front = (normal[:, 2] > 0.5) & (xyz[:, 0] > -0.55) & (xyz[:, 0] < -0.25) & (xyz[:, 1] > 0.1) & (xyz[:, 1] < 0.6)
+    assert front.sum() > 1000
+    assert find_copies(xyz, normal, front, ~front) == []
+
+
+def test_nothing_to_copy_gives_no_copies(table):
+    xyz, normal, label = table
+    none = np.zeros(len(xyz), bool)
+    assert find_copies(xyz, normal, none, ~none) == []
+    few = none.copy()
+    few[np.flatnonzero(label == 1)[:5]] = True
+    assert find_copies(xyz, normal, few, ~few) == []  # too few points to have a shape
+    assert find_copies(xyz, normal, label == 1, none) == []  # no free points
+
+
+def session_of(xyz, normal, parts=("top", "leg")) -> EditSession:
+    scan = make_scan(xyz.astype(np.float32), normal=normal.astype(np.float32), source="table", normalize=False)
+    labels = np.arange(scan.n, dtype=np.int32) // 50  # any superpoints: repeat does not use them
+    return EditSession(scan, Superpoints(labels, np.zeros((0, 2), np.int64)), parts=parts)
+
+
+def test_repeat_labels_the_copies_as_new_instances_in_one_undo_step(table):
+    xyz, normal, label = table
+    s = session_of(xyz, normal)
+    s._apply("assign", np.flatnonzero(label == 1), np.full(int((label == 1).sum()), 1, np.int32),
+             np.zeros(int((label == 1).sum()), np.int32))
+    s._apply("assign", np.flatnonzero(label == 0), np.zeros(int((label == 0).sum()), np.int32),
+             np.ones(int((label == 0).sum()), np.int32))
+    before = s.ins.copy()
+    ids = s.repeat(0)
+    assert len(ids) == 3 and len(set(ids)) == 3 and not set(ids) & {0, 1}
+    for k in range(2, 5):
+        got = max(ids, key=lambda i: iou(s.ins == i, label == k))
+        assert iou(s.ins == got, label == k) >= 0.9 and (s.sem[s.ins == got] == 1).all()
+    assert all(len(s.seeds[i].base) == (s.ins == i).sum() for i in ids)  # region clicks continue them
+    assert (s.ins[label <= 1] == before[label <= 1]).all()  # the leg and the (confirmed) top are kept
+    assert s.undo() and (s.ins == before).all()  # all copies gone in one step
+    assert s.redo() and len(np.unique(s.ins[label >= 2])) >= 3
+
+
+def test_repeat_of_a_missing_instance_does_nothing(table):
+    xyz, normal, label = table
+    s = session_of(xyz, normal)
+    assert s.repeat(-1) == [] and s.repeat(7) == [] and not s.can_undo
