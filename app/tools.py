@@ -81,6 +81,18 @@ class ToolActions:
         view.emit("active")
         return point
 
+    def label_copies(self, view: ClientView) -> list[int]:
+        """"Label copies": the active instance's repeats in the scan become instances of its part
+        (one undo step, EditSession.repeat); the status line says how many were found."""
+        session, instance = view.session, view.active_instance
+        if session is None or instance is None or instance < 0 or not (session.ins == instance).any():
+            self.set_status(view, "Label copies: label one instance first (it becomes the active one), then press it")
+            return []
+        ids = session.repeat(instance)
+        found = f"{len(ids)} cop{'y' if len(ids) == 1 else 'ies'}" if ids else "no copies"
+        self.set_status(view, f"**{view.key}**: Label copies found {found} of instance {instance}")
+        return ids
+
     def pick(self, view: ClientView, origin, direction) -> int | None:
         """The drawn point under the ray (what the user sees; of a large scan a subsample), as a
         scan index: its superpoint then acts on every point."""

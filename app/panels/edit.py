@@ -31,6 +31,8 @@ def build(controller, view) -> None:
             " **Paint**: click = one superpoint, Ctrl+click = erase it. **Remove**: click = unlabel the whole instance"
             " under it (a wrong proposal). Shift+drag: a rectangle."
         )
+        g["copies"] = gui.add_button("Label copies", icon=viser.Icon.COPY,
+                                     hint="label the places where the active instance's shape repeats (legs, mirrored doors, knobs) as new instances of its part")
         g["undo"] = gui.add_button("Undo", icon=viser.Icon.ARROW_BACK_UP, disabled=True)
         g["redo"] = gui.add_button("Redo", icon=viser.Icon.ARROW_FORWARD_UP, disabled=True)
         g["granularity"] = gui.add_slider("Granularity", GRANULARITY[0], GRANULARITY[1], 0.01, DEFAULT_REG,
@@ -92,6 +94,7 @@ def build(controller, view) -> None:
     g["propose"].on_click(bind(view, propose))
     g["color"].on_update(bind(view, lambda: controller.set_mode(view, g["color"].value)))
     g["tool"].on_click(bind(view, lambda: controller.set_tool(view, g["tool"].value)))
+    g["copies"].on_click(bind(view, lambda: controller.label_copies(view)))
     g["undo"].on_click(bind(view, lambda: controller.undo(view)))
     g["redo"].on_click(bind(view, lambda: controller.redo(view)))
     g["granularity"].on_update(bind(view, granularity))
