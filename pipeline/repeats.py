@@ -13,6 +13,19 @@ normals). Two guards keep false copies out:
 - size: the copy holds SIZE times the template's points or it is not one;
 - context: a flat part matches anywhere on a larger flat panel. A placement whose border runs on
   smoothly into coplanar free points, where the template's border does not, is no copy (CONTEXT).
+Measured (fused PartNet-Mobility scans, 50k points; the annotator pressing it once per part
+with more instances, after that part's first instance, the press counted as a click):
+- finds real copies: Table_23372's legs (IoU 0.92 / 0.87 / 0.88 with the other three from one
+  ground-truth leg, before the continuation guard moved outside the box; 1 of 3, IoU 0.92, after)
+  and its door's mirror (0.93), mirrored
+  doors (StorageFurniture_44781 0.92, _45332 0.84), Table_26387 / _23782 legs 0.94 / 0.97;
+- but on the tuning set from nothing (Table 1-6, StorageFurniture 1-8: 97 instances) it made
+  clicks worse, 7.77 -> 8.09 per instance (27 presses: about 7 good copies, 25 junk ones, 17
+  presses finding nothing). Junk: a drawer's housing, tabletop slabs and unlabeled geometry that
+  repeat the shape; knobs and handles (under ~100 points) are mostly not found. Hence
+  `app.annotator.COPIES` is off; the guards (COVER, FILL, CONTEXT, APART) are where precision is.
+- latency: 1.4 s CPU on a 50k fused scan, 1.1-1.5 s on a 300k demo scan (the search subsamples
+  to WORK points).
 Plain numpy and scipy's cKDTree: open3d's registration refines one pose at a time, and here
 hundreds of candidate poses are scored at once.
 """
