@@ -233,7 +233,7 @@ class EditSession(History):
                 return []
             part = int(self.sem[held][0])
             free = ((self.ins < 0) | ~self.confirmed) & ~held
-            copies = find_copies(self.scan.xyz, self.scan.normal, held, free)
+            copies = find_copies(self.scan.xyz, self.scan.normal, held, free, rgb=self.scan.rgb)
             if not copies:
                 return []
             first = self._new_instance()

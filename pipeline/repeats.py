@@ -9,10 +9,16 @@ For each turn R, translations t = q - R p are Hough-voted over pairs of a templa
 free scan point q whose normals agree; the peaks are refined by translation-only ICP and scored
 by the share of template points with a free scan point within NEAR spacings and an agreeing
 normal. A copy's points are the free points within NEAR of the placed template (with agreeing
-normals). Two guards keep false copies out:
+normals). Guards keep false copies out:
 - size: the copy holds SIZE times the template's points or it is not one;
 - context: a flat part matches anywhere on a larger flat panel. A placement whose border runs on
-  smoothly into coplanar free points, where the template's border does not, is no copy (CONTEXT).
+  smoothly into coplanar free points, where the template's border does not, is no copy (CONTEXT);
+- apart and fill: copies of a solid do not overlap (APART: a drawer is not its own housing), and
+  a copy fills its box as the template fills its own (FILL);
+- colour: a copy's mean colour is near the template's (COLOR). Of 128 candidate placements from
+  ground-truth templates on the tuning shapes (Table 1-6, StorageFurniture 1-8, Oven_101808 and
+  _101917), the guards without colour kept 25-33 with 14-16 of them junk; with COLOR 20 and
+  CONTEXT 0.45 they keep 17, 1 of them junk (`/tmp/s8h12r/feat.py`).
 Measured (fused PartNet-Mobility scans, 50k points; the annotator pressing it once per part
 with more instances, after that part's first instance, the press counted as a click):
 - finds real copies: Table_23372's legs (IoU 0.92 / 0.87 / 0.88 with the other three from one
@@ -43,7 +49,8 @@ COVER = 0.85  # share of template points covered for a copy
 SIZE = (0.7, 1.4)  # copy points / template points
 APART = 0.3  # boxes of two copies (or a copy and the template) overlap at most this much
 FILL = 0.15  # a copy may fill its box this much less than the template fills its own
-CONTEXT = 0.3  # a copy's border may run on smoothly this much more often than the template's
+CONTEXT = 0.45  # a copy's border may run on smoothly this much more often than the template's
+COLOR = 20.0  # a copy's mean colour lies this near the template's (RGB 0-255, Euclidean)
 TEMPLATE = 300  # template points scored
 ANCHORS = 40  # template points that vote
 SAMPLE = 4000  # free points that vote
@@ -83,9 +90,11 @@ def find_copies(
     free: np.ndarray,
     spacing: float | None = None,
     seed: int = 0,
+    rgb: np.ndarray | None = None,
 ) -> list[np.ndarray]:
     """Boolean point masks, one per copy of the `mask` points found among the `free` points; the
-    copies overlap neither `mask` nor each other, best first."""
+    copies overlap neither `mask` nor each other, best first. With `rgb` (N, 3) a copy's mean
+    colour must be within COLOR of the template's."""
     xyz = np.asarray(xyz, np.float64)
     normal = np.asarray(normal, np.float64)
     mask = np.asarray(mask, bool)
@@ -135,7 +144,7 @@ def find_copies(
             t1, score = _refine(tree, xyz[work], normal[work], p @ turn.T, pn @ turn.T, t0, near, work_spacing)
             if score >= COVER:
                 candidates.append((score, k, t1))
-    return _accept(xyz, normal, mask, free, inst, candidates, spacing, near)
+    return _accept(xyz, normal, mask, free, inst, candidates, spacing, near, rgb)
 
 
 def _mean_normals(tree, normals, at, k: int = 16) -> np.ndarray:
@@ -170,13 +179,14 @@ def _plane_step(residual: np.ndarray, normals: np.ndarray) -> np.ndarray:
     return np.linalg.solve(a + 1e-3 * np.trace(a) * np.eye(3), b)
 
 
-def _accept(xyz, normal, mask, free, inst, candidates, spacing, near) -> list[np.ndarray]:
+def _accept(xyz, normal, mask, free, inst, candidates, spacing, near, rgb=None) -> list[np.ndarray]:
     """The copy masks of the candidates that pass the size and context guards, greedily best first."""
     base = inst if len(inst) <= 5000 else inst[:: len(inst) // 5000 + 1]
     center = xyz[inst].mean(axis=0)
     own_box = xyz[inst].min(axis=0), xyz[inst].max(axis=0)
     own = _continuation(xyz, normal, mask, spacing, *own_box)
     own_fill = _fill(xyz, mask, *own_box)
+    colour = None if rgb is None else np.asarray(rgb, np.float64)
     taken = mask.copy()
     boxes = [(xyz[inst].min(axis=0) - near, xyz[inst].max(axis=0) + near)]  # the template's, then each copy's
     copies: list[np.ndarray] = []
@@ -194,6 +204,8 @@ def _accept(xyz, normal, mask, free, inst, candidates, spacing, near) -> list[np
         copy = np.zeros(len(xyz), bool)
         copy[box[ok]] = True
         if not SIZE[0] <= copy.sum() / len(inst) <= SIZE[1]:
+            continue
+        if colour is not None and np.linalg.norm(colour[copy].mean(axis=0) - colour[inst].mean(axis=0)) > COLOR:
             continue
         if _fill(xyz, copy, lo + near, hi - near) < own_fill - FILL:
             continue

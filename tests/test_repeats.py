@@ -142,3 +142,12 @@ def test_repeat_of_a_missing_instance_does_nothing(table):
     xyz, normal, label = table
     s = session_of(xyz, normal)
     assert s.repeat(-1) == [] and s.repeat(7) == [] and not s.can_undo
+
+
+def test_a_copy_of_another_colour_is_not_one(table):
+    xyz, normal, label = table
+    rgb = np.full((len(xyz), 3), 120, np.uint8)
+    rgb[label == 4] = (200, 40, 40)  # the same shape, painted another colour: another part
+    copies = find_copies(xyz, normal, label == 1, label != 1, rgb=rgb)
+    found = sorted(max(range(2, 5), key=lambda k: iou(c, label == k)) for c in copies)
+    assert found == [2, 3]
