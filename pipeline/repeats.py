@@ -47,6 +47,7 @@ NEAR = 2.5  # spacings: a template point is covered by a scan point this near
 AGREE = 0.8  # cos: normals agree
 COVER = 0.85  # share of template points covered for a copy
 SIZE = (0.7, 1.4)  # copy points / template points
+SAME = 0.7  # candidates whose boxes overlap this much are one place (only the best scored is tried)
 APART = 0.3  # boxes of two copies (or a copy and the template) overlap at most this much
 FILL = 0.15  # a copy may fill its box this much less than the template fills its own
 CONTEXT = 0.45  # a copy's border may run on smoothly this much more often than the template's
@@ -54,7 +55,8 @@ COLOR = 20.0  # a copy's mean colour lies this near the template's (RGB 0-255, E
 TEMPLATE = 300  # template points scored
 ANCHORS = 40  # template points that vote
 SAMPLE = 4000  # free points that vote
-PEAKS = 12  # vote peaks refined per turn
+PEAKS = 12  # vote peaks kept per turn
+VOTES = 0.3  # of those, refined: the ones with at least this share of the best peak's votes
 WORK = 60_000  # free points searched at most (a larger scan is subsampled for the search)
 EDGE = 0.9  # a point whose neighbours' mean normal is shorter than this lies on an edge or corner
 MATCH = 0.15  # two points' neighbourhood mean normals this close (after the turn) may correspond
@@ -73,6 +75,7 @@ def turns() -> np.ndarray:
 
 
 TURNS = turns()
+_SIDE, _HALF = 1 << 12, 1 << 11  # vote cells per axis in a key (a scan spans far fewer)
 
 
 def estimate_spacing(xyz: np.ndarray, sample: int = 2000, seed: int = 0) -> float:
@@ -128,22 +131,31 @@ def find_copies(
         vote, shape_q = vote[pick], shape_q[pick]
     q = xyz[vote]
     bin_size = max(2.0 * spacing * np.sqrt(len(pool) / max(len(vote), 1)), 2 * near)
-    candidates = []  # (score, turn, t)
+    sq_q = (shape_q**2).sum(axis=1)
+    peaks = []  # (votes, turn, cell centre)
     for k, turn in enumerate(TURNS):
         pa, sa = p[anchors] @ turn.T, shape_p[anchors] @ turn.T
-        a, b = np.nonzero(np.linalg.norm(sa[:, None] - shape_q[None], axis=2) < MATCH)
+        dist2 = (sa**2).sum(axis=1)[:, None] + sq_q[None] - 2 * sa @ shape_q.T
+        a, b = np.nonzero(dist2 < MATCH**2)
         if not len(a):
             continue
-        cell = np.floor((q[b] - pa[a]) / bin_size).astype(np.int64)
-        keys = np.unique(np.column_stack([a, cell]), axis=0)[:, 1:]  # one vote per anchor and cell
-        keys, counts = np.unique(keys, axis=0, return_counts=True)
+        cell = np.floor((q[b] - pa[a]) / bin_size).astype(np.int64) + _HALF  # cells as one int64 key
+        key = (cell[:, 0] * _SIDE + cell[:, 1]) * _SIDE + cell[:, 2]
+        key = np.unique(a * _SIDE**3 + key) % _SIDE**3  # one vote per anchor and cell
+        keys, counts = np.unique(key, return_counts=True)
         for j in np.argsort(-counts)[:PEAKS]:
             if counts[j] < max(3, 0.2 * len(anchors)):
                 break
-            t0 = (keys[j] + 0.5) * bin_size
-            t1, score = _refine(tree, xyz[work], normal[work], p @ turn.T, pn @ turn.T, t0, near, work_spacing)
-            if score >= COVER:
-                candidates.append((score, k, t1))
+            c = np.array([keys[j] // _SIDE**2, keys[j] // _SIDE % _SIDE, keys[j] % _SIDE]) - _HALF
+            peaks.append((int(counts[j]), k, (c + 0.5) * bin_size))
+    candidates = []  # (score, turn, t)
+    top = max((v for v, _, _ in peaks), default=0)
+    for votes, k, t0 in peaks:
+        if votes < VOTES * top:
+            continue
+        t1, score = _refine(tree, xyz[work], normal[work], p @ TURNS[k].T, pn @ TURNS[k].T, t0, near, work_spacing)
+        if score >= COVER:
+            candidates.append((score, k, t1))
     return _accept(xyz, normal, mask, free, inst, candidates, spacing, near, rgb)
 
 
@@ -189,12 +201,16 @@ def _accept(xyz, normal, mask, free, inst, candidates, spacing, near, rgb=None) 
     colour = None if rgb is None else np.asarray(rgb, np.float64)
     taken = mask.copy()
     boxes = [(xyz[inst].min(axis=0) - near, xyz[inst].max(axis=0) + near)]  # the template's, then each copy's
+    tried: list[tuple[np.ndarray, np.ndarray]] = []
     copies: list[np.ndarray] = []
     for score, k, t in sorted(candidates, key=lambda c: -c[0]):
         placed = (xyz[base] - center) @ TURNS[k].T + t
         placed_n = normal[base] @ TURNS[k].T
         lo, hi = placed.min(axis=0) - near, placed.max(axis=0) + near
         box = np.flatnonzero(free & ~taken & np.all((xyz >= lo) & (xyz <= hi), axis=1))
+        if any(_overlap((lo, hi), other) > SAME for other in tried):
+            continue  # the same place under another turn or peak, scored lower
+        tried.append((lo, hi))
         if not len(box) or any(_overlap((lo, hi), other) > APART for other in boxes):
             continue
         d, j = cKDTree(placed).query(xyz[box], k=4, distance_upper_bound=near)
