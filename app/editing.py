@@ -28,6 +28,7 @@ import pipeline.region as region_mod
 from pipeline.superpoints import Superpoints
 
 Recut = Callable[[Scan, float], Superpoints]  # (scan, reg) -> superpoints
+REPEAT_OVER_PROPOSED = True  # "Label copies" may take points of proposals not yet confirmed
 
 
 @dataclass(frozen=True)
@@ -232,7 +233,7 @@ class EditSession(History):
             if not held.any():
                 return []
             part = int(self.sem[held][0])
-            free = ((self.ins < 0) | ~self.confirmed) & ~held
+            free = ((self.ins < 0) | (~self.confirmed & REPEAT_OVER_PROPOSED)) & ~held
             copies = find_copies(self.scan.xyz, self.scan.normal, held, free, rgb=self.scan.rgb)
             if not copies:
                 return []

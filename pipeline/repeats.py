@@ -15,9 +15,9 @@ normals). Guards keep false copies out:
   smoothly into coplanar free points, where the template's border does not, is no copy (CONTEXT);
 - apart and fill: copies of a solid do not overlap (APART: a drawer is not its own housing), and
   a copy fills its box as the template fills its own (FILL);
-- colour: a copy's mean colour is near the template's (COLOR). Of 128 candidate placements from
+- colour: a copy's mean colour is near the template's (COLOR_GAP). Of 128 candidate placements from
   ground-truth templates on the tuning shapes (Table 1-6, StorageFurniture 1-8, Oven_101808 and
-  _101917), the guards without colour kept 25-33 with 14-16 of them junk; with COLOR 20 and
+  _101917), the guards without colour kept 25-33 with 14-16 of them junk; with COLOR_GAP 20 and
   CONTEXT 0.45 they keep 17, 1 of them junk (`/tmp/s8h12r/feat.py`).
 Measured (fused PartNet-Mobility scans, 50k points; the annotator pressing it once per part
 with more instances, after that part's first instance, the press counted as a click):
@@ -51,7 +51,7 @@ SAME = 0.7  # candidates whose boxes overlap this much are one place (only the b
 APART = 0.3  # boxes of two copies (or a copy and the template) overlap at most this much
 FILL = 0.15  # a copy may fill its box this much less than the template fills its own
 CONTEXT = 0.45  # a copy's border may run on smoothly this much more often than the template's
-COLOR = 20.0  # a copy's mean colour lies this near the template's (RGB 0-255, Euclidean)
+COLOR_GAP = 20.0  # a copy's mean colour lies this near the template's (RGB 0-255, Euclidean)
 TEMPLATE = 300  # template points scored
 ANCHORS = 40  # template points that vote
 SAMPLE = 4000  # free points that vote
@@ -97,7 +97,7 @@ def find_copies(
 ) -> list[np.ndarray]:
     """Boolean point masks, one per copy of the `mask` points found among the `free` points; the
     copies overlap neither `mask` nor each other, best first. With `rgb` (N, 3) a copy's mean
-    colour must be within COLOR of the template's."""
+    colour must be within COLOR_GAP of the template's."""
     xyz = np.asarray(xyz, np.float64)
     normal = np.asarray(normal, np.float64)
     mask = np.asarray(mask, bool)
@@ -221,7 +221,7 @@ def _accept(xyz, normal, mask, free, inst, candidates, spacing, near, rgb=None) 
         copy[box[ok]] = True
         if not SIZE[0] <= copy.sum() / len(inst) <= SIZE[1]:
             continue
-        if colour is not None and np.linalg.norm(colour[copy].mean(axis=0) - colour[inst].mean(axis=0)) > COLOR:
+        if colour is not None and np.linalg.norm(colour[copy].mean(axis=0) - colour[inst].mean(axis=0)) > COLOR_GAP:
             continue
         if _fill(xyz, copy, lo + near, hi - near) < own_fill - FILL:
             continue
