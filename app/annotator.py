@@ -37,6 +37,7 @@ JUNK_MIN = 0.002  # a proposed instance under this share of the points is not wo
 FRESH_BELOW = 0.5  # a proposed instance this far off (IoU) is not continued: the instance starts fresh
 COPIES = False  # press "Label copies" after the first instance of a part that has more (off: measured worse, see pipeline.repeats)
 COPIES_DONE = False  # press only when that first instance reached the target IoU (not when capped)
+COPIES_MIN_CLICKS = 0  # press only when that first instance took at least this many clicks (an expensive part)
 JUNK_MODE = "remove"  # "negative": Ctrl-clicks on a junk instance; "remove": the Remove tool (one click)
 
 
@@ -78,7 +79,7 @@ def annotate_regions(session, gt_sem: np.ndarray, gt_ins: np.ndarray, edges: np.
         if instance is not None:
             claimed.add(int(instance))
         clicks = len(ious) - 1
-        if COPIES and instance is not None and part not in pressed and (ious[-1] >= target or not COPIES_DONE) and _unfinished(session, gt_sem, gt_ins, part, done, claimed, target):
+        if instance is not None and part not in pressed and _wants_copies(session, gt_sem, gt_ins, part, done, claimed, ious, target):
             pressed.add(part)
             session.repeat(int(instance))  # "Label copies": one press, counted as one click
             clicks += 1
@@ -149,6 +150,14 @@ def _farthest(xyz: np.ndarray, edges: np.ndarray, inside: np.ndarray, outside: n
             best_k = first if top > best else min(best_k, first)
             best = top
     return best_k
+
+
+def _wants_copies(session, gt_sem, gt_ins, part: int, done: set[int], claimed: set[int], ious: list[float], target: float) -> bool:
+    """Whether the annotator presses "Label copies" after the first instance of `part` (COPIES and
+    its conditions; a choice, so it may read the ground truth)."""
+    if not COPIES or (COPIES_DONE and ious[-1] < target) or len(ious) - 1 < COPIES_MIN_CLICKS:
+        return False
+    return _unfinished(session, gt_sem, gt_ins, part, done, claimed, target)
 
 
 def _unfinished(session, gt_sem, gt_ins, part: int, done: set[int], claimed: set[int], target: float) -> bool:
