@@ -151,3 +151,25 @@ def test_a_copy_of_another_colour_is_not_one(table):
     copies = find_copies(xyz, normal, label == 1, label != 1, rgb=rgb)
     found = sorted(max(range(2, 5), key=lambda k: iou(c, label == k)) for c in copies)
     assert found == [2, 3]
+
+
+def test_the_annotator_presses_label_copies_only_when_it_can_help(monkeypatch):
+    import app.annotator as annotator
+    from types import SimpleNamespace
+
+    gt_sem = np.array([0] * 4 + [0] * 4 + [1] * 4, np.int32)  # two instances of part 0, one of part 1
+    gt_ins = np.array([0] * 4 + [1] * 4 + [2] * 4, np.int32)
+    session = SimpleNamespace(sem=np.where(gt_ins == 0, 0, -1), ins=np.where(gt_ins == 0, 5, -1))
+    wants = lambda ious, done={0}: annotator._wants_copies(session, gt_sem, gt_ins, 0, set(done), {5}, ious, 0.9)
+    monkeypatch.setattr(annotator, "COPIES", False)
+    assert not wants([0.0, 1.0])
+    monkeypatch.setattr(annotator, "COPIES", True)
+    assert wants([0.0, 1.0])  # instance 1 of the part is still unlabeled
+    assert not wants([0.0, 1.0], done={0, 1})  # no instance of the part left
+    session.sem, session.ins = np.where(gt_ins <= 1, 0, -1), np.where(gt_ins == 0, 5, np.where(gt_ins == 1, 6, -1))
+    assert not wants([0.0, 1.0])  # the other one is labeled already
+    session.sem, session.ins = np.where(gt_ins == 0, 0, -1), np.where(gt_ins == 0, 5, -1)
+    monkeypatch.setattr(annotator, "COPIES_DONE", True)
+    assert not wants([0.0, 0.5]) and wants([0.0, 0.5, 0.95])  # capped under the target: no press
+    monkeypatch.setattr(annotator, "COPIES_MIN_CLICKS", 3)
+    assert not wants([0.0, 0.95]) and wants([0.0, 0.3, 0.6, 0.95])  # a cheap part: no press
