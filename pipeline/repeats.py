@@ -19,19 +19,22 @@ normals). Guards keep false copies out:
   ground-truth templates on the tuning shapes (Table 1-6, StorageFurniture 1-8, Oven_101808 and
   _101917), the guards without colour kept 25-33 with 14-16 of them junk; with COLOR_GAP 20 and
   CONTEXT 0.45 they keep 17, 1 of them junk (`/tmp/s8h12r/feat.py`).
-Measured (fused PartNet-Mobility scans, 50k points; the annotator pressing it once per part
-with more instances, after that part's first instance, the press counted as a click):
-- finds real copies: Table_23372's legs (IoU 0.92 / 0.87 / 0.88 with the other three from one
-  ground-truth leg, before the continuation guard moved outside the box; 1 of 3, IoU 0.92, after)
-  and its door's mirror (0.93), mirrored
-  doors (StorageFurniture_44781 0.92, _45332 0.84), Table_26387 / _23782 legs 0.94 / 0.97;
-- but on the tuning set from nothing (Table 1-6, StorageFurniture 1-8: 97 instances) it made
-  clicks worse, 7.77 -> 8.09 per instance (27 presses: about 7 good copies, 25 junk ones, 17
-  presses finding nothing). Junk: a drawer's housing, tabletop slabs and unlabeled geometry that
-  repeat the shape; knobs and handles (under ~100 points) are mostly not found. Hence
-  `app.annotator.COPIES` is off; the guards (COVER, FILL, CONTEXT, APART) are where precision is.
-- latency: 1.4 s CPU on a 50k fused scan, 1.1-1.5 s on a 300k demo scan (the search subsamples
-  to WORK points).
+Measured (fused PartNet-Mobility scans, 50k points):
+- from ground-truth templates it finds real copies: Table_23372's legs (IoU 0.92 / 0.87 / 0.88)
+  and its door's mirror (0.93), Table_26387's legs (0.95 / 0.94 / 0.94), mirrored doors
+  (StorageFurniture_44781 0.91), Oven_101917's knobs (0.98 / 0.97 / 0.93); handles and most
+  knobs (under ~100 points) are not found;
+- it does not lower the simulated annotator's clicks (app.annotator.COPIES, the press counted as
+  a click; clicks include the junk removals). Tuning set from nothing (Table 1-6,
+  StorageFurniture 1-8, 97 instances; off: 754 clicks, 7.77 a instance): pressing after every
+  first instance, early guards 785; COLOR_GAP 10, SIZE (0.8, 1.25), only after an instance at the
+  target 774; with the final guards, only after an instance at the target that took 3+ clicks
+  766 (14 presses, 4 copies of IoU >= 0.5). Oven store replays (4+ stored; off 154): 165 / 164 / 161.
+  The annotator's own templates are worse than the ground truth's (a leg capped at IoU 0.4-0.7
+  repeats badly), a door is 1-2 region clicks anyway, and most presses find nothing and cost a
+  click. Hence COPIES is off; the button is there for users (chair legs: tests/test_browser_copies.py).
+- latency (`/tmp/s8h12r/lat.py`, loaded machine): 0.77-0.95 s CPU on a 50k fused scan,
+  0.68-0.76 s on a 300k demo scan (the search subsamples to WORK points).
 Plain numpy and scipy's cKDTree: open3d's registration refines one pose at a time, and here
 hundreds of candidate poses are scored at once.
 """
