@@ -12,8 +12,9 @@ unlabeled with the Remove tool, one click each (they would teach the store a wro
 AGILE3D, clicks on the scene count; panel presses (a part, New instance, a tool) do not.
 
 One panel press does count: "Label copies" (`EditSession.repeat`, pipeline.repeats). With COPIES
-on (off by default: it cost clicks on the tuning set, see pipeline.repeats), when the first ground-truth instance of a part is done (IoU reached or MAX_CLICKS spent) and the ground
-truth holds more instances of that part, the annotator presses it once, and that press is counted
+on (off by default: it costs clicks in the store replays, see pipeline.repeats), when the first ground-truth instance of a part is done (it reached the target in COPIES_MIN_CLICKS or more
+clicks; COPIES_DONE False: or spent MAX_CLICKS) and the ground truth holds an instance of that
+part not yet labeled at the target, the annotator presses it once, and that press is counted
 as one click (conservative: it is one more action than a part choice). The copies it makes are
 then continued like proposals by the part's later instances; a copy that matches nothing is
 removed as junk (one click each), and one that took another part's points costs clicks there.
@@ -35,9 +36,9 @@ THRESHOLDS = (0.8, 0.85, 0.9)
 JUNK_CLICKS = 3  # negative clicks spent at most on a proposed instance that matches nothing
 JUNK_MIN = 0.002  # a proposed instance under this share of the points is not worth a click
 FRESH_BELOW = 0.5  # a proposed instance this far off (IoU) is not continued: the instance starts fresh
-COPIES = False  # press "Label copies" after the first instance of a part that has more (off: measured worse, see pipeline.repeats)
-COPIES_DONE = False  # press only when that first instance reached the target IoU (not when capped)
-COPIES_MIN_CLICKS = 0  # press only when that first instance took at least this many clicks (an expensive part)
+COPIES = False  # press "Label copies" after the first instance of a part that has more (off: see pipeline.repeats)
+COPIES_DONE = True  # press only when that first instance reached the target IoU (not when capped)
+COPIES_MIN_CLICKS = 3  # press only when that first instance took at least this many clicks (an expensive part)
 JUNK_MODE = "remove"  # "negative": Ctrl-clicks on a junk instance; "remove": the Remove tool (one click)
 
 

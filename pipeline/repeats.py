@@ -24,15 +24,20 @@ Measured (fused PartNet-Mobility scans, 50k points):
   and its door's mirror (0.93), Table_26387's legs (0.95 / 0.94 / 0.94), mirrored doors
   (StorageFurniture_44781 0.91), Oven_101917's knobs (0.98 / 0.97 / 0.93); handles and most
   knobs (under ~100 points) are not found;
-- it does not lower the simulated annotator's clicks (app.annotator.COPIES, the press counted as
-  a click; clicks include the junk removals). Tuning set from nothing (Table 1-6,
-  StorageFurniture 1-8, 97 instances; off: 754 clicks, 7.77 a instance): pressing after every
-  first instance, early guards 785; COLOR_GAP 10, SIZE (0.8, 1.25), only after an instance at the
-  target 774; with the final guards, only after an instance at the target that took 3+ clicks
-  766 (14 presses, 4 copies of IoU >= 0.5). Oven store replays (4+ stored; off 154): 165 / 164 / 161.
-  The annotator's own templates are worse than the ground truth's (a leg capped at IoU 0.4-0.7
-  repeats badly), a door is 1-2 region clicks anyway, and most presses find nothing and cost a
-  click. Hence COPIES is off; the button is there for users (chair legs: tests/test_browser_copies.py).
+- the simulated annotator (app.annotator.COPIES; the press counted as a click; clicks include
+  junk removals; `/tmp/s8h12r/traj.py`, a copy of /tmp/h12t/traj.py that counts them):
+  from nothing, held-out set (Table 7, StorageFurniture 8, Refrigerator 4, Oven 4: 163 instances),
+  COPIES off 1247 clicks (7.65 a instance) -> on 1190 (7.30): 23 presses; the legs of
+  Table_26657 / _28164 / _32932 come as 3 copies at IoU 0.91-0.97 (-22 clicks each), but door
+  copies at IoU 0.83 cost more to finish than a fresh door (StorageFurniture_45354 +5, _46120 +4).
+  Tuning set (Table 1-6, StorageFurniture 1-8: 97 instances): off 754 (7.77) -> on 766 (7.90;
+  earlier guards and pressing after every first instance: 785, 8.09). Store replays, 4+ stored
+  (`/tmp/s8h12r/rp.py`, /tmp/h12e/rp.py with settings reaching this module): Oven 154 -> 161,
+  StorageFurniture 252 -> 264 (267 with copies on unlabeled points only), Refrigerator 138 -> 141.
+  The annotator presses after a first instance that reached the target in 3+ clicks
+  (COPIES_DONE, COPIES_MIN_CLICKS: a leg capped at IoU 0.4-0.7 repeats badly, a door is 1-2
+  clicks anyway); most presses still find nothing and cost a click. COPIES stays off: it
+  gains from nothing on the held-out set and loses with a store, the issue's row.
 - latency (`/tmp/s8h12r/lat.py`, loaded machine): 0.77-0.95 s CPU on a 50k fused scan,
   0.68-0.76 s on a 300k demo scan (the search subsamples to WORK points).
 Plain numpy and scipy's cKDTree: open3d's registration refines one pose at a time, and here

@@ -161,6 +161,8 @@ def test_the_annotator_presses_label_copies_only_when_it_can_help(monkeypatch):
     gt_ins = np.array([0] * 4 + [1] * 4 + [2] * 4, np.int32)
     session = SimpleNamespace(sem=np.where(gt_ins == 0, 0, -1), ins=np.where(gt_ins == 0, 5, -1))
     wants = lambda ious, done={0}: annotator._wants_copies(session, gt_sem, gt_ins, 0, set(done), {5}, ious, 0.9)
+    monkeypatch.setattr(annotator, "COPIES_DONE", False)
+    monkeypatch.setattr(annotator, "COPIES_MIN_CLICKS", 0)
     monkeypatch.setattr(annotator, "COPIES", False)
     assert not wants([0.0, 1.0])
     monkeypatch.setattr(annotator, "COPIES", True)
