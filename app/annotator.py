@@ -12,7 +12,8 @@ unlabeled with the Remove tool, one click each (they would teach the store a wro
 AGILE3D, clicks on the scene count; panel presses (a part, New instance, a tool) do not.
 
 One panel press does count: "Label copies" (`EditSession.repeat`, pipeline.repeats). With COPIES
-on (off by default: it costs clicks in the store replays, see pipeline.repeats), when the first ground-truth instance of a part is done (it reached the target in COPIES_MIN_CLICKS or more
+on (off by default: it costs clicks in the store replays, see pipeline.repeats), when the first
+ground-truth instance of a part is done (it reached the target in COPIES_MIN_CLICKS or more
 clicks; COPIES_DONE False: or spent MAX_CLICKS) and the ground truth holds an instance of that
 part not yet labeled at the target, the annotator presses it once, and that press is counted
 as one click (conservative: it is one more action than a part choice). The copies it makes are
