@@ -33,11 +33,13 @@ Measured (fused PartNet-Mobility scans, 50k points):
   Tuning set (Table 1-6, StorageFurniture 1-8: 97 instances): off 754 (7.77) -> on 766 (7.90;
   earlier guards and pressing after every first instance: 785, 8.09). Store replays, 4+ stored
   (`/tmp/s8h12r/rp.py`, /tmp/h12e/rp.py with settings reaching this module): Oven 154 -> 161,
-  StorageFurniture 252 -> 264 (267 with copies on unlabeled points only), Refrigerator 138 -> 141.
+  StorageFurniture 252 -> 264 (267 with copies on unlabeled points only), Refrigerator 138 -> 141,
+  Table 672 -> 652 (its legs).
   The annotator presses after a first instance that reached the target in 3+ clicks
   (COPIES_DONE, COPIES_MIN_CLICKS: a leg capped at IoU 0.4-0.7 repeats badly, a door is 1-2
   clicks anyway); most presses still find nothing and cost a click. COPIES stays off: it
-  gains from nothing on the held-out set and loses with a store, the issue's row.
+  gains on legs (from nothing on the held-out set, and Table with a store) and loses on doors
+  and drawers (Oven, StorageFurniture, Refrigerator with a store); the lead's call.
 - latency (`/tmp/s8h12r/lat.py`, loaded machine): 0.77-0.95 s CPU on a 50k fused scan,
   0.68-0.76 s on a 300k demo scan (the search subsamples to WORK points).
 Plain numpy and scipy's cKDTree: open3d's registration refines one pose at a time, and here
