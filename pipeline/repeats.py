@@ -34,7 +34,7 @@ Measured (fused PartNet-Mobility scans, 50k points):
   earlier guards and pressing after every first instance: 785, 8.09). Store replays, 4+ stored
   (`/tmp/s8h12r/rp.py`, /tmp/h12e/rp.py with settings reaching this module): Oven 154 -> 161,
   StorageFurniture 252 -> 264 (267 with copies on unlabeled points only), Refrigerator 138 -> 141,
-  Table 672 -> 652 (its legs).
+  Table 672 -> 652 (its legs), Bottle 46 -> 46; mean of the five per instance 5.88 -> 5.95.
   The annotator presses after a first instance that reached the target in 3+ clicks
   (COPIES_DONE, COPIES_MIN_CLICKS: a leg capped at IoU 0.4-0.7 repeats badly, a door is 1-2
   clicks anyway); most presses still find nothing and cost a click. COPIES stays off: it
