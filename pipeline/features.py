@@ -67,6 +67,15 @@ brings it to 48 but loses handles (StorageFurniture_45213's oracle 0.89 -> 0.85)
 70, 6493 100 / 100 / 86, 8736 92 / 84 / 78, a8848 82 / 75 / 67: no normals loses on 3517 and 3615
 (3517 at a file-like count, 57 lid pieces against 49); 10k on five, missed lid (3615, 4084) as
 much as lid spread into the neck (6493, a8848).
+Next session (s8h11n), with scans with a file's normals held bit for bit (so the training rows,
+the no-normals variant's cut included, stay as they were): seed 0, main 58.8 / 54.4 / 54.4. The
+0.3 weight on the test scan's cut alone: no normals 53.2 (its rows no longer match the variant's);
+also labeled on the cut at full weight, each superpoint taking 0.5 / 0.65 of its points' mean
+probabilities there (kept: `prototype.SECOND_CUT_SHARE`): 55.0 / 55.1, with the mirrored scan's
+labels averaged in too 54.7. On the 10k copies, test-time only (their training rows fixed):
+labeled also on a cut merging pieces of 4 points 54.1, on a k=10 cut 53.5, mirror averaged 54.2,
+smoothing weight 1 twice 52.1 (Bottle 80.6 -> 84.3, StorageFurniture 47.9 -> 38.3: handles
+smoothed into doors). Orientation is right on every Bottle test shape at 10k (seed 0).
 """
 
 from __future__ import annotations

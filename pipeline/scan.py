@@ -213,7 +213,10 @@ def _grid_normals(xyz: np.ndarray, k: int, seed: int = 0) -> np.ndarray:
     return normal
 
 
-def estimate_normals(xyz: np.ndarray, k: int = 16) -> np.ndarray:
+NORMALS_K = 16  # neighbours of a PCA normal (superpoints.normals_estimated recomputes them)
+
+
+def estimate_normals(xyz: np.ndarray, k: int = NORMALS_K) -> np.ndarray:
     """PCA normals (k nearest neighbours, or a voxel block above KNN_NORMALS_MAX points so a
     1M-point PLY loads in about a second), oriented away from the centroid."""
     n = xyz.shape[0]

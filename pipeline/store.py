@@ -220,7 +220,7 @@ def superpoint_cut() -> str:
     from pipeline import superpoints as S
 
     defaults = {k: v.default for k, v in inspect.signature(S.compute_superpoints).parameters.items() if v.default is not inspect.Parameter.empty and k != "progress"}
-    consts = {k: getattr(S, k) for k in ("COLOR_WEIGHT", "POSITION_WEIGHT", "THREADS", "CP_OPTIONS", "CUT_POINTS", "ASSIGN_K") if hasattr(S, k)}
+    consts = {k: getattr(S, k) for k in ("COLOR_WEIGHT", "POSITION_WEIGHT", "THREADS", "CP_OPTIONS", "CUT_POINTS", "ASSIGN_K", "ESTIMATED_SAMPLE", "ESTIMATED_MATCH", "ESTIMATED_SHARE") if hasattr(S, k)}
     return json.dumps({"defaults": defaults, "constants": consts}, sort_keys=True, default=str)
 
 

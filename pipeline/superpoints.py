@@ -68,6 +68,17 @@ SPARSE_MIN_SIZE = 2
 # detector (K=8 seed 0, dev split, 10k copies; 58.2 canonical): k=10 50.4, 6 53.3, 4 54.2, 3 50.4
 # mIoU; handle IoU 25 -> 52 at k=4. The 10k training variants are cut the same way.
 SPARSE_K = 4
+# Scans whose normals the loader estimated (pipeline.scan.estimate_normals; `normals_estimated`
+# tells them) are cut with their normals weighted by ESTIMATED_NORMAL_WEIGHT (issue 11): PCA
+# normals vary more than a file's on small curved parts and on fused panels, so the cut followed
+# that noise (h11c: StorageFurniture_35059 199 superpoints with the file's normals, 540 with
+# estimated ones, 290 at 0.3; Bottle_3615's lid 31, 116, 75). The prototype's training variant
+# without normals is still cut at weight 1 (`pipeline.detectors.prototype.input_variants`), so
+# scans with a file's normals are cut, described and labeled exactly as before.
+ESTIMATED_NORMAL_WEIGHT = 0.3
+ESTIMATED_SAMPLE = 200  # points whose normals `normals_estimated` recomputes
+ESTIMATED_MATCH = 0.99999  # |cos| of a recomputed normal and the scan's that counts as the same
+ESTIMATED_SHARE = 0.99  # share of the sample that must match
 
 
 def is_sparse(n: int, dense_points: int = DENSE_POINTS) -> bool:
@@ -114,9 +125,29 @@ def knn_edges(xyz: np.ndarray, k: int = 10) -> np.ndarray:
     return np.stack([key // n, key % n], axis=1)
 
 
-def point_features(scan: Scan) -> np.ndarray:
-    """(N, 6) float32 [normal, 0.3 * rgb / 255]: what a superpoint is constant in."""
-    return np.hstack([scan.normal, COLOR_WEIGHT * scan.rgb.astype(np.float32) / 255.0]).astype(np.float32)
+def point_features(scan: Scan, normal_weight: float = 1.0) -> np.ndarray:
+    """(N, 6) float32 [normal_weight * normal, 0.3 * rgb / 255]: what a superpoint is constant in."""
+    normal = scan.normal if normal_weight == 1.0 else normal_weight * scan.normal
+    return np.hstack([normal, COLOR_WEIGHT * scan.rgb.astype(np.float32) / 255.0]).astype(np.float32)
+
+
+def normals_estimated(scan: Scan) -> bool:
+    """Whether the scan carries the loader's estimated normals (`pipeline.scan.estimate_normals`,
+    its kNN PCA, used up to KNN_NORMALS_MAX points) rather than its file's: recomputed on a seeded
+    sample of ESTIMATED_SAMPLE points they all match (|cos| > ESTIMATED_MATCH). A file's normals
+    match the PCA ones on flat faces too, never near creases: on the 129 dev-split scans of
+    ../shared/data/fused at most 93% of the sample (Box_100162) match even to 0.999, while the
+    loader's match on 100% to 0.99999, also on 10k-point scans (h11c). The scan does not record
+    where its normals came from. Above KNN_NORMALS_MAX points (voxel-block normals) this says False."""
+    from pipeline.scan import KNN_NORMALS_MAX, NORMALS_K, _neighbourhood_normals
+
+    n = scan.n
+    if n < 32 or n > KNN_NORMALS_MAX:
+        return False
+    idx = np.random.default_rng(0).choice(n, min(ESTIMATED_SAMPLE, n), replace=False)
+    _, nbr = cKDTree(scan.xyz).query(scan.xyz[idx], k=min(NORMALS_K, n), workers=KNN_WORKERS)
+    est = _neighbourhood_normals(scan.xyz.astype(np.float64)[nbr])
+    return float(np.mean(np.abs(np.einsum("ni,ni->n", est, scan.normal[idx])) > ESTIMATED_MATCH)) >= ESTIMATED_SHARE
 
 
 def edge_weights(xyz: np.ndarray, features: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -137,6 +168,7 @@ def compute_superpoints(
     dense_points: int = DENSE_POINTS,
     sparse_least: int = SPARSE_MIN_SIZE,
     sparse_k: int = SPARSE_K,
+    estimated_normal_weight: float = ESTIMATED_NORMAL_WEIGHT,
     progress: Callable[[float, str], None] | None = None,
     cut_with: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> Superpoints:
@@ -146,7 +178,8 @@ def compute_superpoints(
     and every point then joins the best-fitting superpoint among its nearest sampled points
     (`assign_to_samples`), so the cost grows linearly with the scan instead of as N^1.5.
     Scans of fewer than `dense_points` points merge smaller pieces (`sparse_min_size`) and cut on
-    at most `sparse_k` neighbours (SPARSE_K).
+    at most `sparse_k` neighbours (SPARSE_K). Scans with estimated normals (`normals_estimated`)
+    weigh their normals by `estimated_normal_weight` (ESTIMATED_NORMAL_WEIGHT; 1: as a file's).
     `progress(fraction, text)` hears of each stage (the app's progress bar). `cut_with` runs
     `cut` (same arguments, same result; default: `cut` itself; the app's preparation passes
     pipeline.apart.cut_apart, which runs it in the cut worker process: cut pursuit holds the GIL).
@@ -156,7 +189,7 @@ def compute_superpoints(
     n = scan.n
     if n == 0:
         return Superpoints(np.zeros(0, np.int32), np.zeros((0, 2), np.int32))
-    features = point_features(scan)
+    features = point_features(scan, estimated_normal_weight if estimated_normal_weight != 1.0 and normals_estimated(scan) else 1.0)
     values = np.hstack([features, position_weight * scan.xyz]) if position_weight else features
     if n <= max_points:
         report(0.0, f"superpoints of {n:,} points")

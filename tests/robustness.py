@@ -36,14 +36,15 @@ def cache_superpoints(folder: Path) -> None:
     folder.mkdir(parents=True, exist_ok=True)
 
     def cached(scan, *args, **kwargs):
-        if args or kwargs:
+        if args or set(kwargs) - {"estimated_normal_weight"}:
             return compute(scan, *args, **kwargs)
-        digest = hashlib.sha1(cut + scan.xyz.tobytes() + scan.normal.tobytes() + scan.rgb.tobytes()).hexdigest()
+        options = json.dumps(kwargs, sort_keys=True).encode() if kwargs else b""  # the prototype's variants pass one
+        digest = hashlib.sha1(cut + options + scan.xyz.tobytes() + scan.normal.tobytes() + scan.rgb.tobytes()).hexdigest()
         path = folder / f"{digest}.npz"
         if path.is_file():
             with np.load(path, allow_pickle=False) as z:
                 return superpoints.Superpoints(labels=z["labels"], edges=z["edges"])
-        sp = compute(scan)
+        sp = compute(scan, **kwargs)
         np.savez(path, labels=sp.labels, edges=sp.edges)
         return sp
 

@@ -38,7 +38,7 @@ from pipeline.features import Moments, features, hull_points, moments
 from pipeline.instances import LEAST, contact, edge_features, edge_samples, group, instance_targets, smallest_instances, typical_sizes
 from pipeline.segmentation import Segmentation
 from pipeline.transfer import shape_references
-from pipeline.superpoints import Superpoints, compute_superpoints, majority
+from pipeline.superpoints import Superpoints, compute_superpoints, majority, normals_estimated
 
 if TYPE_CHECKING:
     from pipeline.scan import Scan
@@ -140,8 +140,10 @@ def input_variants(shape: Scan, normal: np.ndarray | None = None) -> list[Scan]:
     the file's (noisy estimated normals: about 2.5x as many on StorageFurniture; 10k points:
     1.25-1.6x as many on the dev split's Bottle test shapes, lids up to 2.6x, measured by h11c,
     see pipeline/features.py), and a classifier fitted on one granularity only lost
-    7-8 mIoU at K=8 on such copies of the test shapes. `normal`: the estimated normals, when
-    kept (`variant_arrays`)."""
+    7-8 mIoU at K=8 on such copies of the test shapes. Both are cut at full normal weight
+    (`compute_superpoints(v, estimated_normal_weight=1.0)`, as before ESTIMATED_NORMAL_WEIGHT:
+    their rows train the labels of every scan), so a scan with estimated normals is also labeled
+    on that cut (SECOND_CUT_SHARE). `normal`: the estimated normals, when kept (`variant_arrays`)."""
     from pipeline.scan import estimate_normals
 
     out = [replace(shape, normal=estimate_normals(shape.xyz) if normal is None else normal)]
@@ -184,7 +186,7 @@ def variant_arrays(shape: Scan) -> dict[str, np.ndarray]:
     variants = input_variants(shape)
     out = {"normal0": np.asarray(variants[0].normal, np.float32)}
     for i, v in enumerate(variants):
-        sp = compute_superpoints(v)
+        sp = compute_superpoints(v, estimated_normal_weight=1.0)  # at full normal weight, as before: see SECOND_CUT_SHARE
         out[f"labels{i}"], out[f"edges{i}"] = np.asarray(sp.labels, np.int32), np.asarray(sp.edges, np.int32).reshape(-1, 2)
     context, spacing = borders.point_context(shape.xyz, shape.normal)
     out["border_context"], out["border_spacing"] = np.asarray(context, np.float32), np.array([spacing], np.float64)
@@ -203,7 +205,7 @@ def variant_superpoints(shape: Scan) -> list[tuple[Scan, Superpoints]]:
     for i, v in enumerate(input_variants(shape, normal)):
         labels, edges = kept.get(f"labels{i}"), kept.get(f"edges{i}")
         ok = labels is not None and edges is not None and labels.shape == (v.n,)
-        out.append((v, Superpoints(labels=labels, edges=edges) if ok else compute_superpoints(v)))
+        out.append((v, Superpoints(labels=labels, edges=edges) if ok else compute_superpoints(v, estimated_normal_weight=1.0)))
     return out
 
 
@@ -372,6 +374,54 @@ CONTACT_CUT = 0.0
 CONTACT_LEAST = 0.0
 
 
+# Scans whose normals the loader estimated are cut with their normals weighted less
+# (pipeline.superpoints.ESTIMATED_NORMAL_WEIGHT), while the training variant without normals is
+# cut at full weight (`input_variants`: its rows also train the labels of scans with a file's
+# normals, which stay as they were). Such a scan is labeled on both cuts: each of its superpoints
+# takes SECOND_CUT_SHARE of the mean over its points of their superpoints' probabilities on the cut
+# at full normal weight (the cut its training rows match). Dev split, K=8, seed 0
+# (`python -m tests.robustness`, no-normals copies, mIoU; canonical 58.8 unchanged): main (one cut
+# at full weight) 54.4; the coarser cut alone 53.2; both, share 0.5 55.0, 0.65 55.1; with the
+# mirrored scan's labels also averaged in 54.7. The cut at full weight is kept per scan
+# (SECOND_CUTS), so a Propose after the first costs the labeling alone.
+SECOND_CUT_SHARE = 0.65
+SECOND_CUTS = 4  # scans whose second cut is remembered
+_SECOND: OrderedDict[str, Superpoints] = OrderedDict()
+
+
+def probabilities(prompt: Prompt, scan: Scan, sp: Superpoints, m: Moments, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(S, classes) probabilities of the prompt's classes on this cut (members, label transfer,
+    smoothing) and the (S, D) descriptors, in the frame `rot`."""
+    x = features(m, rot)
+    probs = members(prompt.tensors, prompt.meta, _forward(prompt.tensors, x), x)
+    return smooth(blend(prompt.tensors, probs, scan.xyz @ rot.T, m.hull @ rot.T, sp), m, SMOOTH), x
+
+
+def second_cut(scan: Scan) -> Superpoints:
+    """The scan cut with its normals at full weight (as the training variant without normals)."""
+    digest = hashlib.sha1(np.ascontiguousarray(scan.xyz).tobytes() + np.ascontiguousarray(scan.normal).tobytes() + np.ascontiguousarray(scan.rgb).tobytes()).hexdigest()
+    sp = _SECOND.get(digest)
+    if sp is None:
+        sp = _SECOND[digest] = compute_superpoints(scan, estimated_normal_weight=1.0)
+        while len(_SECOND) > SECOND_CUTS:
+            with contextlib.suppress(KeyError):  # another thread's Propose may have evicted it first
+                _SECOND.popitem(last=False)
+    return sp
+
+
+def second_cut_probabilities(prompt: Prompt, scan: Scan, m: Moments, rot: np.ndarray) -> np.ndarray:
+    """(N, classes) each point's probabilities on `second_cut` (same frame `rot`, same hull)."""
+    sp2 = second_cut(scan)
+    probs, _ = probabilities(prompt, scan, sp2, moments(scan, sp2, m.hull), rot)
+    return probs[sp2.labels]
+
+
+def per_superpoint(point_probs: np.ndarray, sp: Superpoints) -> np.ndarray:
+    """(S, classes) the mean of `point_probs` over each superpoint's points."""
+    count = np.maximum(np.bincount(sp.labels, minlength=sp.count), 1).astype(np.float64)
+    return np.stack([np.bincount(sp.labels, weights=point_probs[:, c], minlength=sp.count) for c in range(point_probs.shape[1])], axis=1) / count[:, None]
+
+
 def classify(prompt: Prompt, scan: Scan, sp: Superpoints, parts: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     """Each superpoint's index into `parts` (-1 = other) and its probability (see `predict`)."""
     pred, conf, _ = predict(prompt, scan, sp, parts)
@@ -383,14 +433,15 @@ def predict(prompt: Prompt, scan: Scan, sp: Superpoints, parts: Sequence[str]) -
     canonical frame (`orient`).
 
     The prompt's parts are matched by name; its parts not asked for count as other, and asked
-    parts it never saw get probability 0.
+    parts it never saw get probability 0. A scan with estimated normals is also labeled on its cut
+    at full normal weight (SECOND_CUT_SHARE).
     """
     known = list(prompt.meta.get("parts", []))
     m = moments(scan, sp)
     rot, _ = orient(prompt.tensors, m)
-    x = features(m, rot)
-    probs = members(prompt.tensors, prompt.meta, _forward(prompt.tensors, x), x)
-    probs = smooth(blend(prompt.tensors, probs, scan.xyz @ rot.T, m.hull @ rot.T, sp), m, SMOOTH)
+    probs, x = probabilities(prompt, scan, sp, m, rot)
+    if SECOND_CUT_SHARE > 0 and normals_estimated(scan):
+        probs = (1 - SECOND_CUT_SHARE) * probs + SECOND_CUT_SHARE * per_superpoint(second_cut_probabilities(prompt, scan, m, rot), sp)
     cols = [known.index(p) + 1 if p in known else -1 for p in parts]
     asked = np.stack([probs[:, c] if c >= 0 else np.zeros(sp.count) for c in cols], axis=1)
     full = np.hstack([1.0 - asked.sum(axis=1, keepdims=True), asked])
