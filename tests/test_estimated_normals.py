@@ -94,12 +94,14 @@ def test_a_scan_with_estimated_normals_is_also_labeled_on_its_full_weight_cut(mo
     taken = []
     second = P.second_cut
     monkeypatch.setattr(P, "second_cut", lambda scan: taken.append(scan) or second(scan))
+    share = P.SECOND_CUT_SHARE
+    assert share > 0
     for scan in (given, loaded):
         sp = compute_superpoints(scan)
         both = P.predict(prompt, scan, sp, scan.parts)
         monkeypatch.setattr(P, "SECOND_CUT_SHARE", 0.0)
         one = P.predict(prompt, scan, sp, scan.parts)
-        monkeypatch.setattr(P, "SECOND_CUT_SHARE", 0.65)
+        monkeypatch.setattr(P, "SECOND_CUT_SHARE", share)
         if scan is given:
             assert not taken and all(np.array_equal(a, b) for a, b in zip(both, one))
         else:

@@ -377,14 +377,16 @@ CONTACT_LEAST = 0.0
 # Scans whose normals the loader estimated are cut with their normals weighted less
 # (pipeline.superpoints.ESTIMATED_NORMAL_WEIGHT), while the training variant without normals is
 # cut at full weight (`input_variants`: its rows also train the labels of scans with a file's
-# normals, which stay as they were). Such a scan is labeled on both cuts: each of its superpoints
-# takes SECOND_CUT_SHARE of the mean over its points of their superpoints' probabilities on the cut
-# at full normal weight (the cut its training rows match). Dev split, K=8, seed 0
-# (`python -m tests.robustness`, no-normals copies, mIoU; canonical 58.8 unchanged): main (one cut
-# at full weight) 54.4; the coarser cut alone 53.2; both, share 0.5 55.0, 0.65 55.1; with the
-# mirrored scan's labels also averaged in 54.7. The cut at full weight is kept per scan
-# (SECOND_CUTS), so a Propose after the first costs the labeling alone.
-SECOND_CUT_SHARE = 0.65
+# normals, which stay as they were). Such a scan is therefore labeled on its cut at full normal
+# weight too (the cut its training rows match): each superpoint of its own (coarser) cut takes
+# SECOND_CUT_SHARE of the mean over its points of their probabilities there. Dev split, K=8
+# (`python -m tests.robustness`, no-normals copies, mIoU; canonical 58.8 on seed 0 unchanged):
+# main (one cut at full weight) 54.4 on seed 0; the coarser cut alone 53.2; share 0.5 55.0, 0.65
+# 55.1 (seeds 0 1 2: 55.1 / 55.3 / 54.8), 0.8 55.4, 1 55.6 (seeds 1 2: see the docstring of
+# pipeline.features); the full-weight cut's superpoints taking 0.35 of the coarser cut's labels
+# instead 54.7; the mirrored scan's labels also averaged in (0.5) 54.7. The cut at full weight is
+# kept per scan (SECOND_CUTS), so a Propose after the first costs the labeling alone.
+SECOND_CUT_SHARE = 1.0
 SECOND_CUTS = 4  # scans whose second cut is remembered
 _SECOND: OrderedDict[str, Superpoints] = OrderedDict()
 
@@ -439,9 +441,13 @@ def predict(prompt: Prompt, scan: Scan, sp: Superpoints, parts: Sequence[str]) -
     known = list(prompt.meta.get("parts", []))
     m = moments(scan, sp)
     rot, _ = orient(prompt.tensors, m)
-    probs, x = probabilities(prompt, scan, sp, m, rot)
-    if SECOND_CUT_SHARE > 0 and normals_estimated(scan):
-        probs = (1 - SECOND_CUT_SHARE) * probs + SECOND_CUT_SHARE * per_superpoint(second_cut_probabilities(prompt, scan, m, rot), sp)
+    estimated = SECOND_CUT_SHARE > 0 and normals_estimated(scan)
+    if estimated and SECOND_CUT_SHARE >= 1.0:  # the own cut's labels would weigh nothing
+        x, probs = features(m, rot), per_superpoint(second_cut_probabilities(prompt, scan, m, rot), sp)
+    else:
+        probs, x = probabilities(prompt, scan, sp, m, rot)
+        if estimated:
+            probs = (1 - SECOND_CUT_SHARE) * probs + SECOND_CUT_SHARE * per_superpoint(second_cut_probabilities(prompt, scan, m, rot), sp)
     cols = [known.index(p) + 1 if p in known else -1 for p in parts]
     asked = np.stack([probs[:, c] if c >= 0 else np.zeros(sp.count) for c in cols], axis=1)
     full = np.hstack([1.0 - asked.sum(axis=1, keepdims=True), asked])
