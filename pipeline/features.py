@@ -71,8 +71,11 @@ Next session (s8h11n), with scans with a file's normals held bit for bit (so the
 the no-normals variant's cut included, stay as they were): seed 0, main 58.8 / 54.4 / 54.4. The
 0.3 weight on the test scan's cut alone: no normals 53.2 (its rows no longer match the variant's);
 also labeled on the cut at full weight, each superpoint taking 0.5 / 0.65 of its points' mean
-probabilities there (kept: `prototype.SECOND_CUT_SHARE`): 55.0 / 55.1, with the mirrored scan's
-labels averaged in too 54.7. On the 10k copies, test-time only (their training rows fixed):
+probabilities there (`prototype.SECOND_CUT_SHARE`): 55.0 / 55.1 (0.65 over seeds 0 1 2: 55.1 /
+55.3 / 54.8), 0.8 55.4, 1 (kept) 55.6 / 56.2 / 55.3 over seeds 0 1 2, 55.7 against canonical 58.5
+(-2.8; 10k and canonical bit for bit main's); with the scan's own cut at weight 0.2 instead of 0.3
+also 55.6; the full-weight cut's superpoints taking 0.35 of the 0.3 cut's labels instead 54.7; with
+the mirrored scan's labels averaged in too (0.5) 54.7. On the 10k copies, test-time only (their training rows fixed):
 labeled also on a cut merging pieces of 4 points 54.1, on a k=10 cut 53.5, mirror averaged 54.2,
 smoothing weight 1 twice 52.1 (Bottle 80.6 -> 84.3, StorageFurniture 47.9 -> 38.3: handles
 smoothed into doors). Orientation is right on every Bottle test shape at 10k (seed 0).
