@@ -20,6 +20,8 @@ superpoints --dense 1000000 --shapes 12` on ../shared/data/raw): purity 0.9964 a
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 from dataclasses import dataclass
 from typing import Callable
 
@@ -144,10 +146,21 @@ def normals_estimated(scan: Scan) -> bool:
     n = scan.n
     if n < 32 or n > KNN_NORMALS_MAX:
         return False
+    key = hashlib.sha1(np.ascontiguousarray(scan.xyz).tobytes() + np.ascontiguousarray(scan.normal).tobytes()).hexdigest()
+    known = _ESTIMATED.get(key)  # the scene's cut asked first; each Propose asks again (the kNN costs ~30 ms at 50k points)
+    if known is not None:
+        return known
     idx = np.random.default_rng(0).choice(n, min(ESTIMATED_SAMPLE, n), replace=False)
     _, nbr = cKDTree(scan.xyz).query(scan.xyz[idx], k=min(NORMALS_K, n), workers=KNN_WORKERS)
     est = _neighbourhood_normals(scan.xyz.astype(np.float64)[nbr])
-    return float(np.mean(np.abs(np.einsum("ni,ni->n", est, scan.normal[idx])) > ESTIMATED_MATCH)) >= ESTIMATED_SHARE
+    answer = _ESTIMATED[key] = float(np.mean(np.abs(np.einsum("ni,ni->n", est, scan.normal[idx])) > ESTIMATED_MATCH)) >= ESTIMATED_SHARE
+    while len(_ESTIMATED) > 64:
+        with contextlib.suppress(KeyError):  # another thread may have evicted it first
+            _ESTIMATED.pop(next(iter(_ESTIMATED)))
+    return answer
+
+
+_ESTIMATED: dict[str, bool] = {}  # normals_estimated's answers by the scan's points and normals
 
 
 def edge_weights(xyz: np.ndarray, features: np.ndarray, edges: np.ndarray) -> np.ndarray:
