@@ -129,6 +129,9 @@ CONCAVE = 10.0  # a concave crease (parts meet there) weighs this much more than
 BEND = 1.0  # affinity falls as exp(-BEND * (1 - cos angle)) across a convex bend
 COLOR = 8.0  # ... and as exp(-COLOR * |rgb difference| / 255 / sqrt 3)
 GAP = 2.0  # ... and as exp(-GAP * (d / median d - 1)) beyond the typical point spacing
+WALL = 0.01  # ... and by this factor where the edge passes through a sampled surface: a slit's wall (walls; 1: off)
+WALL_RADIUS = 1.5  # ... a wall point lies within this many point spacings of the edge's middle
+WALL_ACROSS = 0.5  # ... and faces across the edge's surface: |cos| to both ends' normals below this
 OTHER = 4.0  # extra size price (in units of lam) of points held by another instance
 ADD = True  # a further positive click adds its seed's own region (positive_region) instead of a re-solve at lower prices
 MAX_SHARE = 0.75  # regions over this share of the scan's points are the object, not a part (a flush drawer's click took 91%)
@@ -159,6 +162,7 @@ LIP_REACH = 6.0  # ... and this many spacings from it
 LIP_ENDS = True  # ... only faces that end within LIP_REACH (not a frame or a neighbour going on past it)
 LIP_OUTSIDE = False  # ... only outside the region's outline (its convex hull in its plane), not a handle plate on it
 LIP_PLANAR = 0.7  # ... where at least this share of the region faces along its main normal (|cos| > 0.9)
+BAND = 0.0  # app.editing: a further click adds only what lies within BAND times its distance to the instance from it (near_instance; 0: off)
 MIN_ATOM = 5  # smaller pieces of a superpoint are specks, not atoms
 # Scans of more points than this get their region graph and levels on the superpoints' own voxel
 # sample (pipeline.superpoints.voxel_sample): at 2M points the full point graph held ~1.8 GB and a
@@ -235,6 +239,9 @@ def point_graph(scan: Scan, k: int = 10, max_points: int | None = None, borders:
     color = COLOR * np.linalg.norm(scan.rgb[u].astype(np.float64) - scan.rgb[v], axis=1) / (255.0 * np.sqrt(3.0))
     gap = GAP * np.maximum(d / max(float(np.median(d)), 1e-12) - 1.0, 0.0)
     affinity = np.exp(-(bend + color + gap))
+    spacing = float(np.median(d)) if len(d) else 0.0
+    if WALL < 1.0 and len(d):
+        affinity = np.where(walls(x, n, edges, spacing), affinity * WALL, affinity)
     crease, split = CREASE, None
     if borders:
         from pipeline import borders as learned
@@ -248,7 +255,31 @@ def point_graph(scan: Scan, k: int = 10, max_points: int | None = None, borders:
     degree = np.bincount(u, affinity, scan.n) + np.bincount(v, affinity, scan.n)
     n_ = scan.n
     weights = sparse.coo_matrix((np.r_[affinity, affinity], (np.r_[u, v], np.r_[v, u])), shape=(n_, n_)).tocsr()
-    return PointGraph(edges, affinity, degree, weights, crease=crease, split=split, spacing=float(np.median(d)) if len(d) else 0.0)
+    return PointGraph(edges, affinity, degree, weights, crease=crease, split=split, spacing=spacing)
+
+
+def walls(x: np.ndarray, n: np.ndarray, edges: np.ndarray, spacing: float, k: int = 8) -> np.ndarray:
+    """(E,) bool: kNN edges that pass through a sampled surface. A flush door and its frame are
+    coplanar (the same normal, no step, the same colour), so the edges jumping the slit between them
+    keep a high affinity; the slit's walls are sampled, though, facing across. An edge is cut where
+    one of the `k` points nearest its middle (within WALL_RADIUS spacings) faces across both its
+    ends' normals (|cos| < WALL_ACROSS) and has them on either side of its plane. A convex corner's
+    side face has both ends of a front edge on one side, so it cuts nothing."""
+    u, v = edges[:, 0], edges[:, 1]
+    dist, near = cKDTree(x).query((x[u] + x[v]) / 2, k=k, distance_upper_bound=WALL_RADIUS * spacing, workers=KNN_WORKERS)
+    cut = np.zeros(len(u), bool)
+    for j in range(near.shape[1]):
+        e = np.flatnonzero(np.isfinite(dist[:, j]) & (near[:, j] != u) & (near[:, j] != v) & ~cut)
+        if not len(e):
+            continue
+        w = near[e, j]
+        nw = n[w]
+        side_u = np.einsum("ij,ij->i", x[u[e]] - x[w], nw)
+        side_v = np.einsum("ij,ij->i", x[v[e]] - x[w], nw)
+        across = (np.abs(np.einsum("ij,ij->i", nw, n[u[e]])) < WALL_ACROSS) & (np.abs(np.einsum("ij,ij->i", nw, n[v[e]])) < WALL_ACROSS)
+        apart = (side_u * side_v < 0) & (np.minimum(np.abs(side_u), np.abs(side_v)) > 0.05 * spacing)
+        cut[e[across & apart]] = True
+    return cut
 
 
 def atoms(graph: PointGraph, labels: np.ndarray, min_size: int = MIN_ATOM) -> np.ndarray:
@@ -463,6 +494,24 @@ def near_click(xyz: np.ndarray, point: int, held: np.ndarray, scale: float | Non
     x = xyz.astype(np.float64)
     d = float(np.sqrt(((x[held] - x[point]) ** 2).sum(axis=1).min())) if held.any() else np.inf
     return ((x - x[point]) ** 2).sum(axis=1) <= (scale * d) ** 2
+
+
+def near_instance(xyz: np.ndarray, point: int, held: np.ndarray, among: np.ndarray, scale: float | None = None) -> np.ndarray:
+    """(N,) bool: the points of `among` (N,) bool within `scale` (BAND) times the click's distance
+    to the instance `held` (N,) bool of it. The annotator clicks, and a user does, in the middle of
+    what is missing: a missed strip along the instance is about twice as thick as that distance,
+    and what lies farther from the instance is a flush neighbour the piece ran into."""
+    scale = BAND if scale is None else scale
+    idx, cand = np.flatnonzero(held), np.flatnonzero(among)
+    out = np.zeros(len(xyz), bool)
+    if not len(idx):
+        out[cand] = True
+        return out
+    tree = cKDTree(xyz[idx].astype(np.float64))
+    reach = scale * float(tree.query(xyz[point].astype(np.float64))[0])
+    out[cand[tree.query(xyz[cand].astype(np.float64), distance_upper_bound=reach * (1 + 1e-9))[0] <= reach]] = True
+    out[point] = True
+    return out
 
 
 def lip(xyz: np.ndarray, normal: np.ndarray, graph: PointGraph, mask: np.ndarray, free: np.ndarray) -> np.ndarray:

@@ -176,3 +176,61 @@ def test_a_further_click_adds_no_more_than_its_limit(scene):
     limit = int(0.3 * (box == 0).sum())
     got = rg.positive_region(graph, levels, seed, np.zeros(0, np.int64), price=price, limit=limit)
     assert got[seed].all() and 0 < got.sum() <= limit
+
+
+def flush_door():
+    """A door flush in its frame: one plane, one colour, split by a slit a third of the point spacing
+    wide whose two walls (the door's edge, the frame's) are sampled 2 spacings deep."""
+    g = (np.arange(60) + 0.5) * H
+    x, y = np.meshgrid(g, g, indexing="ij")
+    front = np.c_[x.ravel(), y.ravel(), np.zeros(x.size)]
+    lo, hi = 0.75, 2.25  # the door's outline, between two rows of points
+    door_front = (np.abs(front[:, 0] - 1.5) < hi - 1.5) & (np.abs(front[:, 1] - 1.5) < hi - 1.5)
+    pts, nrm, door = [front], [np.tile([0.0, 0.0, 1.0], (len(front), 1))], [door_front]
+    t = (np.arange(int((hi - lo) / (H / 2))) + 0.5) * H / 2 + lo  # along each side of the outline
+    z = -np.array([0.5, 1.0, 1.5, 2.0]) * H
+    tt, zz = np.meshgrid(t, z, indexing="ij")
+    tt, zz = tt.ravel(), zz.ravel()
+    for axis in (0, 1):
+        for edge, outward in ((lo, -1.0), (hi, 1.0)):
+            for offset, is_door in ((-0.15 * H * outward, True), (0.15 * H * outward, False)):
+                p = np.zeros((len(tt), 3))
+                p[:, axis], p[:, 1 - axis], p[:, 2] = edge + offset, tt, zz
+                n = np.zeros((len(tt), 3))
+                n[:, axis] = outward if is_door else -outward  # the door's edge faces out, the frame's faces in
+                pts.append(p), nrm.append(n), door.append(np.full(len(tt), is_door))
+    xyz, normal, door = np.concatenate(pts), np.concatenate(nrm), np.concatenate(door)
+    return make_scan(xyz, np.full((len(xyz), 3), 128, np.uint8), normal=normal), door
+
+
+def test_walls_cut_the_edges_across_a_flush_slit_and_next_to_nothing_on_plain_boxes(scene):
+    scan, door = flush_door()
+    graph = rg.point_graph(scan)
+    e = graph.edges
+    across = door[e[:, 0]] != door[e[:, 1]]
+    front = (scan.normal[e[:, 0], 2] > 0.9) & (scan.normal[e[:, 1], 2] > 0.9)
+    cut = rg.walls(scan.xyz.astype(np.float64), scan.normal.astype(np.float64), e, graph.spacing)
+    assert cut[across & front].mean() > 0.95
+    lo, hi = scan.xyz[door, :2].min(axis=0), scan.xyz[door, :2].max(axis=0)
+    far = np.minimum(np.abs(scan.xyz[e[:, 0], None, :2] - np.stack([lo, hi])), 1).min(axis=1)  # (E, 2) to the outline's lines
+    corner = far.max(axis=1) < 2 * graph.spacing
+    assert not cut[~across & ~corner].any()  # where the slit's walls end (the door's corners) their planes may reach past
+    # convex corners and concave creases: their faces separate no edge's ends, but where B's walls
+    # meet (a concave corner), their planes reach past it and cut a few of A's top edges round it
+    box_scan, _, _, box_graph = scene
+    cut = rg.walls(box_scan.xyz.astype(np.float64), box_scan.normal.astype(np.float64), box_graph.edges, box_graph.spacing)
+    assert cut.mean() < 0.005, cut.mean()
+
+
+@pytest.mark.parametrize("wall", [rg.WALL, 1.0])
+def test_one_click_selects_a_door_flush_in_its_frame_only_with_walls(monkeypatch, wall):
+    monkeypatch.setattr(rg, "WALL", wall)
+    scan, door = flush_door()
+    graph = rg.point_graph(scan)
+    one = np.zeros(scan.n, np.int32)  # one superpoint holds door and frame: only the slit tells them apart
+    levels = [rg.level(graph, Superpoints(one, np.zeros((0, 2), np.int64)))]
+    got = rg.region(graph, levels, seed_of(scan, door & (scan.normal[:, 2] > 0.9)))[0]
+    if wall < 1.0:
+        assert iou(got, door) > 0.95, iou(got, door)
+    else:  # the hand-made affinity alone sees no border there
+        assert iou(got, door) < 0.9, iou(got, door)
