@@ -262,17 +262,25 @@ def walls(x: np.ndarray, n: np.ndarray, edges: np.ndarray, spacing: float, k: in
     """(E,) bool: kNN edges that pass through a sampled surface. A flush door and its frame are
     coplanar (the same normal, no step, the same colour), so the edges jumping the slit between them
     keep a high affinity; the slit's walls are sampled, though, facing across. An edge is cut where
-    one of the `k` points nearest its middle (within WALL_RADIUS spacings) faces across both its
-    ends' normals (|cos| < WALL_ACROSS) and has them on either side of its plane. A convex corner's
-    side face has both ends of a front edge on one side, so it cuts nothing."""
+    one of the `k` wall points nearest its middle (points with a neighbour facing across theirs),
+    within WALL_RADIUS spacings, faces across both its ends' normals (|cos| < WALL_ACROSS) and has
+    them on either side of its plane. A convex corner's side face has both ends of a front edge on
+    one side, so it cuts nothing; a wall's plane reaches a little past where the wall ends (a
+    concave corner), and cuts a few edges round it."""
     u, v = edges[:, 0], edges[:, 1]
-    dist, near = cKDTree(x).query((x[u] + x[v]) / 2, k=k, distance_upper_bound=WALL_RADIUS * spacing, workers=KNN_WORKERS)
     cut = np.zeros(len(u), bool)
+    wall = np.unique(edges[np.abs(np.einsum("ij,ij->i", n[u], n[v])) < WALL_ACROSS])
+    if not len(wall):
+        return cut
+    dist, near = cKDTree(x[wall]).query((x[u] + x[v]) / 2, k=min(k, len(wall)), distance_upper_bound=WALL_RADIUS * spacing, workers=KNN_WORKERS)
+    dist, near = dist.reshape(len(u), -1), near.reshape(len(u), -1)
     for j in range(near.shape[1]):
-        e = np.flatnonzero(np.isfinite(dist[:, j]) & (near[:, j] != u) & (near[:, j] != v) & ~cut)
+        e = np.flatnonzero(np.isfinite(dist[:, j]) & ~cut)
+        w = wall[near[e, j]]
+        keep = (w != u[e]) & (w != v[e])
+        e, w = e[keep], w[keep]
         if not len(e):
             continue
-        w = near[e, j]
         nw = n[w]
         side_u = np.einsum("ij,ij->i", x[u[e]] - x[w], nw)
         side_v = np.einsum("ij,ij->i", x[v[e]] - x[w], nw)
