@@ -186,7 +186,7 @@ class EditSession(History):
             removed = np.zeros(self.scan.n)  # +1: a Ctrl-click's region, kept out; -1: a click's, kept in
             removed[old.removed], removed[old.added] = 1.0, -1.0
             add = region_mod.ADD and not negative and old.price is not None
-            ball = None
+            ball = beyond = None
             keep = np.array(pos, np.int64)  # what a Ctrl-click's region must leave in
             if negative and not len(keep) and region_mod.ANCHOR:  # a proposal never clicked: its far end stays
                 keep = np.array([region_mod.farthest_point(self.scan.xyz, np.flatnonzero(held), point)])
@@ -201,13 +201,19 @@ class EditSession(History):
                 if limit is not None and got.sum() > limit:  # even the click's finest atom is too big: what lies near it
                     ball = region_mod.near_click(self.scan.xyz, int(point), held)
                     got &= ball
+                if region_mod.BAND:  # a click in the middle of a missed strip: the strip is about twice as thick
+                    near = region_mod.near_instance(self.scan.xyz, int(point), held, got)
+                    beyond, got = got & ~near & ~held, near
                 removed[region_mod.nearer(self.scan.xyz, point, np.array(neg, np.int64), got)] = -1.0
-            args = (keep, np.array(neg, np.int64), base, other, logodds, old.price, removed, not negative and not add)
+            solve_removed = removed if beyond is None else np.where(beyond & (removed == 0), 1.0, removed)  # this solve keeps it out too
+            args = (keep, np.array(neg, np.int64), base, other, logodds, old.price, solve_removed, not negative and not add)
             mask, price = region_of(graph, levels, *args)
             if negative and region_mod.ONLY_REMOVES:
                 mask &= held  # a Ctrl-click only takes away: its re-solve never grows the instance
             if ball is not None:
                 mask = held | (mask & ball)
+            if beyond is not None:  # ... nor what lies past the band, even where the seed's atom runs on
+                mask &= ~beyond
             if not negative and region_mod.ONLY_ADDS:
                 mask |= held  # a click only adds: it says nothing against what the instance holds
             if not negative and region_mod.LIP:  # a planar region takes its raised frame (a door panel's)

@@ -108,6 +108,36 @@ that door's IoU after one click goes 0.78 -> 0.94. Measured at LIP 3, main -> LI
 Table replays (4+ stored) 672 -> 672. So LIP is on (3): it gains on framed doors (Refrigerator)
 and costs 8 clicks of about 1,240 from nothing on the held-out shapes; the acceptance run of the
 lead's final main measures it on all five categories (the closing note).
+
+Flush slits and the band (s8h12f; the same commands: from nothing `traj.py $TUNE`, main 7.77 clicks
+per instance, 21.6% capped; replays `MIN_STORED=4 ... rp.py /tmp/h12p/cap_C hand`, main
+Refrigerator 138, StorageFurniture 252, Oven 154, Table 672). Why capped instances stay capped:
+on Table_23372 a door and its frame are one plane (normals equal, no step along the normal, the
+same texture) and the slit between them is a third of a point spacing wide: 20% of the edges
+across a door's border kept an affinity over 0.5 (capacity 202 round a door, no cheaper than a cut
+through the door), so even the finest atoms straddle (best reachable IoU from the finest atoms
+0.73, 9 of 13 instances under 0.9; still 0.82 with levels down to reg 0.002), and a further click's
+atom flooded the frame and the next drawer (one click: 2,824 points, 342 of them the door's). The
+slit's walls are sampled, though: WALL (`walls`) cuts an edge that one of the wall points near its
+middle separates (its plane between the two ends, facing across both): crossing edges over 0.5
+fall to 4-8% round doors and drawers (capacity 202 -> 42), interior edges under 0.05 go 1.5% ->
+1.7%. BAND (`near_instance`): a further click adds only what lies within 2.5 times its distance to
+the instance; it is in the middle of what is missed, so a missed strip is about twice as thick as
+that, and what lies farther is a flush neighbour its atom runs on into (BAND 2.0 / 3.5: 7.32 /
+7.35 with the re-solve free to pass the band; keeping it out of the re-solve too: 7.37).
+Measured, main -> WALL -> WALL + BAND: tuning set 7.77 -> 7.57 -> 7.37 (capped 21.6% -> 16.5% ->
+13.4%); replays Refrigerator 138 -> 111 -> 112, StorageFurniture 252 -> 178 -> 180, Oven 154 ->
+142 -> 142, Table 672 -> 671 -> 641. Where no signal is left (Table_23372's and Table_25308's legs
+against the side panels, and the tabletop's flush sides: the border edges over 0.5 are coplanar,
+cos > 0.99, no offset along the normal, at the usual spacing, and Table_25308 is one flat colour,
+std 0), only the clicks place the border. Tried and not kept: a further click or Ctrl-click
+changing only its own piece, no re-solve (4 shapes 10.53 -> 11.61; Ctrl-clicks only: 11.25: the
+re-solve's point-level border is worth more than what it undoes); a Ctrl-click's re-solve taking
+out only points nearer to it than to the positive clicks (10.42 -> 11.28); an edge's affinity
+capped by the path through the point nearest its middle (door capacity 202 -> 141, interior
+median 0.59 -> 0.54: weaker than the walls); walls from all points' 8 nearest (about the same
+cuts, twice the CPU); edge triangle support (leaking edges cross with as many triangles as
+interior ones).
 """
 
 from __future__ import annotations
@@ -162,7 +192,7 @@ LIP_REACH = 6.0  # ... and this many spacings from it
 LIP_ENDS = True  # ... only faces that end within LIP_REACH (not a frame or a neighbour going on past it)
 LIP_OUTSIDE = False  # ... only outside the region's outline (its convex hull in its plane), not a handle plate on it
 LIP_PLANAR = 0.7  # ... where at least this share of the region faces along its main normal (|cos| > 0.9)
-BAND = 0.0  # app.editing: a further click adds only what lies within BAND times its distance to the instance from it (near_instance; 0: off)
+BAND = 2.5  # app.editing: a further click adds only what lies within BAND times its distance to the instance (near_instance; 0: off)
 MIN_ATOM = 5  # smaller pieces of a superpoint are specks, not atoms
 # Scans of more points than this get their region graph and levels on the superpoints' own voxel
 # sample (pipeline.superpoints.voxel_sample): at 2M points the full point graph held ~1.8 GB and a

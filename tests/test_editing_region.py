@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 from test_region import iou, seed_of, superpoints_of, two_boxes
 
 from app.editing import EditSession
@@ -259,3 +260,32 @@ def test_a_click_on_a_door_panel_takes_its_raised_frame_but_not_a_plate_on_it_or
     s = EditSession(scan, sp, parts=("door",))
     got = s.ins == s.region_click(int(seed_of(scan, face == 0)[0]), part=0)
     assert (got & (face == 2)).sum() < 0.05 * (face == 2).sum()
+
+
+@pytest.mark.parametrize("band", [2.5, 0.0])
+def test_a_further_click_in_a_missed_strip_adds_the_strip_not_the_flush_neighbour_its_atom_runs_on_into(monkeypatch, band):
+    from pipeline import region
+    from pipeline.superpoints import Superpoints, adjacency, knn_edges
+
+    monkeypatch.setattr(region, "BAND", band)
+    scan, _, _, grid = plane()
+    x = scan.xyz
+    panel = (grid[:, 0] < 0.4) & (grid[:, 1] < 0.4)
+    beside = (grid[:, 0] >= 0.4) & (grid[:, 1] < 0.4)  # a strip of the part and a flush neighbour past it, one superpoint
+    labels = np.where(panel, 0, np.where(beside, 1, 2)).astype(np.int32)
+    s = EditSession(scan, Superpoints(labels, adjacency(labels, knn_edges(x, 10))), parts=("door",))
+    inst = s.region_click(int(seed_of(scan, panel)[0]), part=0)
+    held = s.ins == inst
+    assert iou(held, panel) > 0.9
+    click = int(np.argmin(np.linalg.norm(grid - [0.45, 0.2], axis=1)))  # the middle of the missed strip 0.4 <= x < 0.5
+    d = np.linalg.norm(x[held] - x[click], axis=1).min()
+    s.region_click(click, part=0, instance=inst)
+    new = (s.ins == inst) & ~held
+    strip_row = beside & (grid[:, 0] < 0.5) & (np.abs(grid[:, 1] - 0.2) < 0.05)
+    far = beside & (grid[:, 0] > 0.7)
+    assert new[strip_row].all()
+    if band:
+        assert not new[far].any()
+        assert cKDTree(x[held]).query(x[new])[0].max() <= band * d + 1e-6  # within BAND times the click's distance of the instance
+    else:  # without the band the click takes the whole superpoint, the neighbour with it
+        assert new[far].all()
