@@ -538,16 +538,23 @@ def near_instance(xyz: np.ndarray, point: int, held: np.ndarray, among: np.ndarr
     """(N,) bool: the points of `among` (N,) bool within `scale` (BAND) times the click's distance
     to the instance `held` (N,) bool of it. The annotator clicks, and a user does, in the middle of
     what is missing: a missed strip along the instance is about twice as thick as that distance,
-    and what lies farther from the instance is a flush neighbour the piece ran into."""
+    and what lies farther is a flush neighbour the piece ran into."""
     scale = BAND if scale is None else scale
-    idx, cand = np.flatnonzero(held), np.flatnonzero(among)
-    out = np.zeros(len(xyz), bool)
+    out = among & held
+    cand = np.flatnonzero(among & ~held)
+    idx = np.flatnonzero(held)
     if not len(idx):
         out[cand] = True
         return out
-    tree = cKDTree(xyz[idx].astype(np.float64))
-    reach = scale * float(tree.query(xyz[point].astype(np.float64))[0])
-    out[cand[tree.query(xyz[cand].astype(np.float64), distance_upper_bound=reach * (1 + 1e-9))[0] <= reach]] = True
+    at = xyz[point].astype(np.float64)
+    reach = scale * float(np.sqrt(((xyz[idx].astype(np.float64) - at) ** 2).sum(axis=1).min()))
+    if len(cand):  # only the instance's points near the candidates are asked (a click runs this)
+        xc = xyz[cand].astype(np.float64)
+        lo, hi = xc.min(axis=0) - reach, xc.max(axis=0) + reach
+        near = idx[np.all((xyz[idx] >= lo) & (xyz[idx] <= hi), axis=1)]
+        if len(near):
+            d = cKDTree(xyz[near].astype(np.float64)).query(xc, distance_upper_bound=reach * (1 + 1e-9))[0]
+            out[cand[d <= reach]] = True
     out[point] = True
     return out
 
