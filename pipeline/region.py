@@ -127,7 +127,10 @@ that, and what lies farther is a flush neighbour its atom runs on into (BAND 2.0
 7.35 with the re-solve free to pass the band; keeping it out of the re-solve too: 7.37).
 Measured, main -> WALL -> WALL + BAND: tuning set 7.77 -> 7.57 -> 7.37 (capped 21.6% -> 16.5% ->
 13.4%); replays Refrigerator 138 -> 111 -> 112, StorageFurniture 252 -> 178 -> 180, Oven 154 ->
-142 -> 142, Table 672 -> 671 -> 641. Where no signal is left (Table_23372's and Table_25308's legs
+142 -> 142, Table 672 -> 671 -> 641; held-out set (`traj.py $HELD`, judged once at the end) 7.65
+-> 6.81 (capped 11.0%). `partslip bench region --points 300000 --shapes 3`, one loaded machine, both
+off -> on: sampled graph median 13.6 -> 15.8 ms CPU a click, graph+levels about 0.95 -> 1.7 s;
+full point graph 42.6 -> 51.0 ms (Chair 42.6 -> 77.9), graph+levels about 2.8 -> 5.7 s. Where no signal is left (Table_23372's and Table_25308's legs
 against the side panels, and the tabletop's flush sides: the border edges over 0.5 are coplanar,
 cos > 0.99, no offset along the normal, at the usual spacing, and Table_25308 is one flat colour,
 std 0), only the clicks place the border. Tried and not kept: a further click or Ctrl-click
