@@ -108,6 +108,39 @@ that door's IoU after one click goes 0.78 -> 0.94. Measured at LIP 3, main -> LI
 Table replays (4+ stored) 672 -> 672. So LIP is on (3): it gains on framed doors (Refrigerator)
 and costs 8 clicks of about 1,240 from nothing on the held-out shapes; the acceptance run of the
 lead's final main measures it on all five categories (the closing note).
+
+Flush slits and the band (s8h12f; the same commands: from nothing `traj.py $TUNE`, main 7.77 clicks
+per instance, 21.6% capped; replays `MIN_STORED=4 ... rp.py /tmp/h12p/cap_C hand`, main
+Refrigerator 138, StorageFurniture 252, Oven 154, Table 672). Why capped instances stay capped:
+on Table_23372 a door and its frame are one plane (normals equal, no step along the normal, the
+same texture) and the slit between them is a third of a point spacing wide: 20% of the edges
+across a door's border kept an affinity over 0.5 (capacity 202 round a door, no cheaper than a cut
+through the door), so even the finest atoms straddle (best reachable IoU from the finest atoms
+0.73, 9 of 13 instances under 0.9; still 0.82 with levels down to reg 0.002), and a further click's
+atom flooded the frame and the next drawer (one click: 2,824 points, 342 of them the door's). The
+slit's walls are sampled, though: WALL (`walls`) cuts an edge that one of the wall points near its
+middle separates (its plane between the two ends, facing across both): crossing edges over 0.5
+fall to 4-8% round doors and drawers (capacity 202 -> 42), interior edges under 0.05 go 1.5% ->
+1.7%. BAND (`near_instance`): a further click adds only what lies within 2.5 times its distance to
+the instance; it is in the middle of what is missed, so a missed strip is about twice as thick as
+that, and what lies farther is a flush neighbour its atom runs on into (BAND 2.0 / 3.5: 7.32 /
+7.35 with the re-solve free to pass the band; keeping it out of the re-solve too: 7.37).
+Measured, main -> WALL -> WALL + BAND: tuning set 7.77 -> 7.57 -> 7.37 (capped 21.6% -> 16.5% ->
+13.4%); replays Refrigerator 138 -> 111 -> 112, StorageFurniture 252 -> 178 -> 180, Oven 154 ->
+142 -> 142, Table 672 -> 671 -> 641; held-out set (`traj.py $HELD`, judged once at the end) 7.65
+-> 6.81 (capped 11.0%). `partslip bench region --points 300000 --shapes 3`, one loaded machine, both
+off -> on: sampled graph median 13.6 -> 15.8 ms CPU a click, graph+levels about 0.95 -> 1.7 s;
+full point graph 42.6 -> 51.0 ms (Chair 42.6 -> 77.9), graph+levels about 2.8 -> 5.7 s. Where no signal is left (Table_23372's and Table_25308's legs
+against the side panels, and the tabletop's flush sides: the border edges over 0.5 are coplanar,
+cos > 0.99, no offset along the normal, at the usual spacing, and Table_25308 is one flat colour,
+std 0), only the clicks place the border. Tried and not kept: a further click or Ctrl-click
+changing only its own piece, no re-solve (4 shapes 10.53 -> 11.61; Ctrl-clicks only: 11.25: the
+re-solve's point-level border is worth more than what it undoes); a Ctrl-click's re-solve taking
+out only points nearer to it than to the positive clicks (10.42 -> 11.28); an edge's affinity
+capped by the path through the point nearest its middle (door capacity 202 -> 141, interior
+median 0.59 -> 0.54: weaker than the walls); walls from all points' 8 nearest (about the same
+cuts, twice the CPU); edge triangle support (leaking edges cross with as many triangles as
+interior ones).
 """
 
 from __future__ import annotations
@@ -129,6 +162,9 @@ CONCAVE = 10.0  # a concave crease (parts meet there) weighs this much more than
 BEND = 1.0  # affinity falls as exp(-BEND * (1 - cos angle)) across a convex bend
 COLOR = 8.0  # ... and as exp(-COLOR * |rgb difference| / 255 / sqrt 3)
 GAP = 2.0  # ... and as exp(-GAP * (d / median d - 1)) beyond the typical point spacing
+WALL = 0.01  # ... and by this factor where the edge passes through a sampled surface: a slit's wall (walls; 1: off)
+WALL_RADIUS = 1.5  # ... a wall point lies within this many point spacings of the edge's middle
+WALL_ACROSS = 0.5  # ... and faces across the edge's surface: |cos| to both ends' normals below this
 OTHER = 4.0  # extra size price (in units of lam) of points held by another instance
 ADD = True  # a further positive click adds its seed's own region (positive_region) instead of a re-solve at lower prices
 MAX_SHARE = 0.75  # regions over this share of the scan's points are the object, not a part (a flush drawer's click took 91%)
@@ -159,6 +195,7 @@ LIP_REACH = 6.0  # ... and this many spacings from it
 LIP_ENDS = True  # ... only faces that end within LIP_REACH (not a frame or a neighbour going on past it)
 LIP_OUTSIDE = False  # ... only outside the region's outline (its convex hull in its plane), not a handle plate on it
 LIP_PLANAR = 0.7  # ... where at least this share of the region faces along its main normal (|cos| > 0.9)
+BAND = 2.5  # app.editing: a further click adds only what lies within BAND times its distance to the instance (near_instance; 0: off)
 MIN_ATOM = 5  # smaller pieces of a superpoint are specks, not atoms
 # Scans of more points than this get their region graph and levels on the superpoints' own voxel
 # sample (pipeline.superpoints.voxel_sample): at 2M points the full point graph held ~1.8 GB and a
@@ -235,6 +272,9 @@ def point_graph(scan: Scan, k: int = 10, max_points: int | None = None, borders:
     color = COLOR * np.linalg.norm(scan.rgb[u].astype(np.float64) - scan.rgb[v], axis=1) / (255.0 * np.sqrt(3.0))
     gap = GAP * np.maximum(d / max(float(np.median(d)), 1e-12) - 1.0, 0.0)
     affinity = np.exp(-(bend + color + gap))
+    spacing = float(np.median(d)) if len(d) else 0.0
+    if WALL < 1.0 and len(d):
+        affinity = np.where(walls(x, n, edges, spacing), affinity * WALL, affinity)
     crease, split = CREASE, None
     if borders:
         from pipeline import borders as learned
@@ -248,7 +288,39 @@ def point_graph(scan: Scan, k: int = 10, max_points: int | None = None, borders:
     degree = np.bincount(u, affinity, scan.n) + np.bincount(v, affinity, scan.n)
     n_ = scan.n
     weights = sparse.coo_matrix((np.r_[affinity, affinity], (np.r_[u, v], np.r_[v, u])), shape=(n_, n_)).tocsr()
-    return PointGraph(edges, affinity, degree, weights, crease=crease, split=split, spacing=float(np.median(d)) if len(d) else 0.0)
+    return PointGraph(edges, affinity, degree, weights, crease=crease, split=split, spacing=spacing)
+
+
+def walls(x: np.ndarray, n: np.ndarray, edges: np.ndarray, spacing: float, k: int = 8) -> np.ndarray:
+    """(E,) bool: kNN edges that pass through a sampled surface. A flush door and its frame are
+    coplanar (the same normal, no step, the same colour), so the edges jumping the slit between them
+    keep a high affinity; the slit's walls are sampled, though, facing across. An edge is cut where
+    one of the `k` wall points nearest its middle (points with a neighbour facing across theirs),
+    within WALL_RADIUS spacings, faces across both its ends' normals (|cos| < WALL_ACROSS) and has
+    them on either side of its plane. A convex corner's side face has both ends of a front edge on
+    one side, so it cuts nothing; a wall's plane reaches a little past where the wall ends (a
+    concave corner), and cuts a few edges round it."""
+    u, v = edges[:, 0], edges[:, 1]
+    cut = np.zeros(len(u), bool)
+    wall = np.unique(edges[np.abs(np.einsum("ij,ij->i", n[u], n[v])) < WALL_ACROSS])
+    if not len(wall):
+        return cut
+    dist, near = cKDTree(x[wall]).query((x[u] + x[v]) / 2, k=min(k, len(wall)), distance_upper_bound=WALL_RADIUS * spacing, workers=KNN_WORKERS)
+    dist, near = dist.reshape(len(u), -1), near.reshape(len(u), -1)
+    for j in range(near.shape[1]):
+        e = np.flatnonzero(np.isfinite(dist[:, j]) & ~cut)
+        w = wall[near[e, j]]
+        keep = (w != u[e]) & (w != v[e])
+        e, w = e[keep], w[keep]
+        if not len(e):
+            continue
+        nw = n[w]
+        side_u = np.einsum("ij,ij->i", x[u[e]] - x[w], nw)
+        side_v = np.einsum("ij,ij->i", x[v[e]] - x[w], nw)
+        across = (np.abs(np.einsum("ij,ij->i", nw, n[u[e]])) < WALL_ACROSS) & (np.abs(np.einsum("ij,ij->i", nw, n[v[e]])) < WALL_ACROSS)
+        apart = (side_u * side_v < 0) & (np.minimum(np.abs(side_u), np.abs(side_v)) > 0.05 * spacing)
+        cut[e[across & apart]] = True
+    return cut
 
 
 def atoms(graph: PointGraph, labels: np.ndarray, min_size: int = MIN_ATOM) -> np.ndarray:
@@ -463,6 +535,31 @@ def near_click(xyz: np.ndarray, point: int, held: np.ndarray, scale: float | Non
     x = xyz.astype(np.float64)
     d = float(np.sqrt(((x[held] - x[point]) ** 2).sum(axis=1).min())) if held.any() else np.inf
     return ((x - x[point]) ** 2).sum(axis=1) <= (scale * d) ** 2
+
+
+def near_instance(xyz: np.ndarray, point: int, held: np.ndarray, among: np.ndarray, scale: float | None = None) -> np.ndarray:
+    """(N,) bool: the points of `among` (N,) bool within `scale` (BAND) times the click's distance
+    to the instance `held` (N,) bool of it. The annotator clicks, and a user does, in the middle of
+    what is missing: a missed strip along the instance is about twice as thick as that distance,
+    and what lies farther is a flush neighbour the piece ran into."""
+    scale = BAND if scale is None else scale
+    out = among & held
+    cand = np.flatnonzero(among & ~held)
+    idx = np.flatnonzero(held)
+    if not len(idx):
+        out[cand] = True
+        return out
+    at = xyz[point].astype(np.float64)
+    reach = scale * float(np.sqrt(((xyz[idx].astype(np.float64) - at) ** 2).sum(axis=1).min()))
+    if len(cand):  # only the instance's points near the candidates are asked (a click runs this)
+        xc = xyz[cand].astype(np.float64)
+        lo, hi = xc.min(axis=0) - reach, xc.max(axis=0) + reach
+        near = idx[np.all((xyz[idx] >= lo) & (xyz[idx] <= hi), axis=1)]
+        if len(near):
+            d = cKDTree(xyz[near].astype(np.float64)).query(xc, distance_upper_bound=reach * (1 + 1e-9))[0]
+            out[cand[d <= reach]] = True
+    out[point] = True
+    return out
 
 
 def lip(xyz: np.ndarray, normal: np.ndarray, graph: PointGraph, mask: np.ndarray, free: np.ndarray) -> np.ndarray:
