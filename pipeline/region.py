@@ -556,10 +556,31 @@ def near_instance(xyz: np.ndarray, point: int, held: np.ndarray, among: np.ndarr
         lo, hi = xc.min(axis=0) - reach, xc.max(axis=0) + reach
         near = idx[np.all((xyz[idx] >= lo) & (xyz[idx] <= hi), axis=1)]
         if len(near):
-            d = cKDTree(xyz[near].astype(np.float64)).query(xc, distance_upper_bound=reach * (1 + 1e-9))[0]
-            out[cand[d <= reach]] = True
+            out[cand[_within(xyz[near].astype(np.float64), xc, reach)]] = True
     out[point] = True
     return out
+
+
+def _within(points: np.ndarray, query: np.ndarray, reach: float, cells: int = 8) -> np.ndarray:
+    """(Q,) bool: `query` points whose nearest of `points` lies within `reach` (the nearest
+    distance cKDTree reports, <= reach). Most are settled on a voxel sample of `points` (one per
+    cube of side reach / `cells`, so every point lies within sqrt 3 sides of a sample point): a
+    sample point within reach says yes, none within reach + sqrt 3 sides says no; only the rest
+    ask every point. Exact, and cheap where the answer is clear: a nearest point 15 spacings off
+    on a dense surface cost a full tree's query about 20 us."""
+    side = reach / cells
+    slack = np.sqrt(3.0) * side * (1 + 1e-6)  # float margins: voxels are found by rounding
+    if not len(points) or not len(query) or not side > 0:
+        return cKDTree(points).query(query, distance_upper_bound=reach * (1 + 1e-9))[0] <= reach if len(points) else np.zeros(len(query), bool)
+    vox = np.floor((points - points.min(axis=0)) / side).astype(np.int64)
+    dims = vox.max(axis=0) + 1
+    first = np.unique((vox[:, 0] * dims[1] + vox[:, 1]) * dims[2] + vox[:, 2], return_index=True)[1]
+    d = cKDTree(points[first]).query(query, distance_upper_bound=reach + 2 * slack)[0]
+    yes = d <= reach * (1 - 1e-9)
+    ask = ~yes & (d - slack <= reach * (1 + 1e-6))  # no: every point lies farther than reach
+    if ask.any():
+        yes[ask] = cKDTree(points).query(query[ask], distance_upper_bound=reach * (1 + 1e-9))[0] <= reach
+    return yes
 
 
 def lip(xyz: np.ndarray, normal: np.ndarray, graph: PointGraph, mask: np.ndarray, free: np.ndarray) -> np.ndarray:
@@ -579,6 +600,9 @@ def lip(xyz: np.ndarray, normal: np.ndarray, graph: PointGraph, mask: np.ndarray
     lo, hi = xi.min(axis=0) - 2 * reach, xi.max(axis=0) + 2 * reach
     near = np.flatnonzero(np.all((xyz >= lo) & (xyz <= hi), axis=1) & free & ~mask)
     near = near[np.abs(normal[near].astype(np.float64) @ axis) > 0.9]
+    if not len(near):
+        return out
+    near = _facing_near(xi, n @ axis, xyz[near].astype(np.float64), normal[near].astype(np.float64) @ axis, near, 2 * reach)
     if not len(near):
         return out
     xn = xyz[near].astype(np.float64)
@@ -615,6 +639,29 @@ def lip(xyz: np.ndarray, normal: np.ndarray, graph: PointGraph, mask: np.ndarray
         near = near[share[comp] <= 0.5]
     out[near] = True
     return out
+
+
+def _facing_near(xi: np.ndarray, along: np.ndarray, xn: np.ndarray, near_along: np.ndarray, near: np.ndarray, bound: float) -> np.ndarray:
+    """`near` without the points that cannot pass `lip`'s facing test: a point facing one way
+    along the axis (|cos| > 0.9) keeps its nearest region point only where that one faces it
+    (cos > 0.9), so that one faces the same way (cos along the axis over 0.5 for unit normals:
+    2 acos 0.9 < acos 0.5); where no such region point lies within `bound`, the nearest
+    region point cannot face it. Exact, and cheap where few region points face that way (a
+    seat's underside, 16 spacings below it, was most of lip's nearest-point queries)."""
+    keep = np.ones(len(near), bool)
+    if max(np.abs(along).max(initial=0.0), np.abs(near_along).max(initial=0.0)) > 1.001:  # not unit normals: the bound fails
+        return near
+    for sign in (1.0, -1.0):
+        group = np.flatnonzero(sign * near_along > 0)
+        compat = sign * along > 0.5
+        if not len(group) or compat.sum() > 0.5 * len(xi):  # no gain: most of the region faces that way
+            continue
+        if not compat.any():
+            keep[group] = False
+            continue
+        d = cKDTree(xi[compat]).query(xn[group], distance_upper_bound=bound)[0]
+        keep[group[~np.isfinite(d)]] = False
+    return near[keep]
 
 
 def farthest_point(xyz: np.ndarray, idx: np.ndarray, point: int) -> int:
