@@ -575,11 +575,11 @@ def _within(points: np.ndarray, query: np.ndarray, reach: float, cells: int = 8)
     vox = np.floor((points - points.min(axis=0)) / side).astype(np.int64)
     dims = vox.max(axis=0) + 1
     first = np.unique((vox[:, 0] * dims[1] + vox[:, 1]) * dims[2] + vox[:, 2], return_index=True)[1]
-    d = cKDTree(points[first]).query(query, distance_upper_bound=reach + 2 * slack)[0]
+    d = _fast_tree(points[first]).query(query, distance_upper_bound=reach + 2 * slack)[0]
     yes = d <= reach * (1 - 1e-9)
     ask = ~yes & (d - slack <= reach * (1 + 1e-6))  # no: every point lies farther than reach
     if ask.any():
-        yes[ask] = cKDTree(points).query(query[ask], distance_upper_bound=reach * (1 + 1e-9))[0] <= reach
+        yes[ask] = _fast_tree(points).query(query[ask], distance_upper_bound=reach * (1 + 1e-9))[0] <= reach
     return yes
 
 
@@ -606,7 +606,7 @@ def lip(xyz: np.ndarray, normal: np.ndarray, graph: PointGraph, mask: np.ndarray
     if not len(near):
         return out
     xn = xyz[near].astype(np.float64)
-    d, j = cKDTree(xi).query(xn, distance_upper_bound=2 * reach)
+    d, j = _nearest(xi, xn, 2 * reach)
     ok = np.isfinite(d)
     near, j, d, xn = near[ok], j[ok], d[ok], xn[ok]
     h = -np.einsum("ij,ij->i", xn - xi[j], normal[idx[j]].astype(np.float64)) / graph.spacing
@@ -641,6 +641,26 @@ def lip(xyz: np.ndarray, normal: np.ndarray, graph: PointGraph, mask: np.ndarray
     return out
 
 
+def _fast_tree(points: np.ndarray) -> cKDTree:
+    """A kd-tree for queries on flat regions: 64-point leaves, midpoint splits (about half the
+    default tree's CPU there). Its distances are the default tree's; among equally near points it
+    may pick another."""
+    return cKDTree(points, leafsize=64, balanced_tree=False)
+
+
+def _nearest(points: np.ndarray, query: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray]:
+    """cKDTree(points).query(query, distance_upper_bound=bound) at about half its CPU: a tree of
+    64-point leaves, midpoint splits (the region is flat: its default tree's queries were most of
+    a large click). The nearest point is the same wherever it is unique; where the two nearest are
+    equally far (the default tree's choice among them depends on its layout), the default tree answers."""
+    dd, jj = _fast_tree(points).query(query, k=2, distance_upper_bound=bound)
+    d, j = dd[:, 0].copy(), jj[:, 0].copy()
+    tie = np.isfinite(dd[:, 1]) & (dd[:, 1] == dd[:, 0])
+    if tie.any():
+        d[tie], j[tie] = cKDTree(points).query(query[tie], distance_upper_bound=bound)
+    return d, j
+
+
 def _facing_near(xi: np.ndarray, along: np.ndarray, xn: np.ndarray, near_along: np.ndarray, near: np.ndarray, bound: float) -> np.ndarray:
     """`near` without the points that cannot pass `lip`'s facing test: a point facing one way
     along the axis (|cos| > 0.9) keeps its nearest region point only where that one faces it
@@ -659,7 +679,7 @@ def _facing_near(xi: np.ndarray, along: np.ndarray, xn: np.ndarray, near_along: 
         if not compat.any():
             keep[group] = False
             continue
-        d = cKDTree(xi[compat]).query(xn[group], distance_upper_bound=bound)[0]
+        d = _fast_tree(xi[compat]).query(xn[group], distance_upper_bound=bound)[0]  # a distance: the same in any tree
         keep[group[~np.isfinite(d)]] = False
     return near[keep]
 
