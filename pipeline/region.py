@@ -305,22 +305,60 @@ def walls(x: np.ndarray, n: np.ndarray, edges: np.ndarray, spacing: float, k: in
     wall = np.unique(edges[np.abs(np.einsum("ij,ij->i", n[u], n[v])) < WALL_ACROSS])
     if not len(wall):
         return cut
-    dist, near = cKDTree(x[wall]).query((x[u] + x[v]) / 2, k=min(k, len(wall)), distance_upper_bound=WALL_RADIUS * spacing, workers=KNN_WORKERS)
-    dist, near = dist.reshape(len(u), -1), near.reshape(len(u), -1)
+    mid = (x[u] + x[v]) / 2
+    ask = np.flatnonzero(_maybe_within(x[wall], mid, WALL_RADIUS * spacing))  # the rest have no wall point near
+    if not len(ask):
+        return cut
+    dist, near = cKDTree(x[wall]).query(mid[ask], k=min(k, len(wall)), distance_upper_bound=WALL_RADIUS * spacing, workers=KNN_WORKERS)
+    dist, near = dist.reshape(len(ask), -1), near.reshape(len(ask), -1)
+    hit = np.zeros(len(ask), bool)
+    au, av = u[ask], v[ask]
+    xu, xv, nu, nv = x[au], x[av], n[au], n[av]  # gathered once, not per neighbour rank
     for j in range(near.shape[1]):
-        e = np.flatnonzero(np.isfinite(dist[:, j]) & ~cut)
-        w = wall[near[e, j]]
-        keep = (w != u[e]) & (w != v[e])
-        e, w = e[keep], w[keep]
-        if not len(e):
+        a = np.flatnonzero(np.isfinite(dist[:, j]) & ~hit)
+        w = wall[near[a, j]]
+        keep = (w != au[a]) & (w != av[a])
+        a, w = a[keep], w[keep]
+        if not len(a):
             continue
-        nw = n[w]
-        side_u = np.einsum("ij,ij->i", x[u[e]] - x[w], nw)
-        side_v = np.einsum("ij,ij->i", x[v[e]] - x[w], nw)
-        across = (np.abs(np.einsum("ij,ij->i", nw, n[u[e]])) < WALL_ACROSS) & (np.abs(np.einsum("ij,ij->i", nw, n[v[e]])) < WALL_ACROSS)
+        nw, xw = n[w], x[w]
+        side_u = np.einsum("ij,ij->i", xu[a] - xw, nw)
+        side_v = np.einsum("ij,ij->i", xv[a] - xw, nw)
+        across = (np.abs(np.einsum("ij,ij->i", nw, nu[a])) < WALL_ACROSS) & (np.abs(np.einsum("ij,ij->i", nw, nv[a])) < WALL_ACROSS)
         apart = (side_u * side_v < 0) & (np.minimum(np.abs(side_u), np.abs(side_v)) > 0.05 * spacing)
-        cut[e[across & apart]] = True
+        hit[a[across & apart]] = True
+    cut[ask[hit]] = True
     return cut
+
+
+def _maybe_within(points: np.ndarray, query: np.ndarray, radius: float, fine: int = 1, max_cells: int = 1 << 25) -> np.ndarray:
+    """(Q,) bool, True for every `query` point with a `points` point within `radius` (and some
+    without): those whose cube of side `radius` / `fine` lies within `fine` cubes of an occupied
+    one along each axis (a point within `radius` does). Exact as a filter. All True where the
+    grid would be over `max_cells` cubes."""
+    side = radius / fine * (1 + 1e-6)
+    if not len(points) or not side > 0:
+        return np.ones(len(query), bool)
+    origin = points.min(axis=0) - fine * side
+    cp = np.floor((points - origin) / side).astype(np.int64)  # >= fine: the grid has room for the neighbours
+    dims = cp.max(axis=0) + fine + 1
+    if float(np.prod(dims.astype(np.float64))) > max_cells:
+        return np.ones(len(query), bool)
+    flat = lambda c: (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]  # noqa: E731
+    occupied = np.unique(flat(cp))
+    grid = np.zeros(int(np.prod(dims)), bool)
+    reach = range(-fine, fine + 1)
+    for dx in reach:
+        for dy in reach:
+            for dz in reach:
+                grid[occupied + (dx * dims[1] + dy) * dims[2] + dz] = True
+    at = np.zeros(len(query), np.int64)
+    inside = np.ones(len(query), bool)
+    for axis in range(3):  # one axis at a time: a large scan's edge midpoints are tens of MB a copy
+        c = np.floor((query[:, axis] - origin[axis]) / side)
+        inside &= (c >= 0) & (c < dims[axis])
+        at = at * dims[axis] + np.clip(c, 0, dims[axis] - 1).astype(np.int64)
+    return grid[at] & inside
 
 
 def atoms(graph: PointGraph, labels: np.ndarray, min_size: int = MIN_ATOM) -> np.ndarray:
