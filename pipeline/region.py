@@ -636,7 +636,7 @@ def lip(xyz: np.ndarray, normal: np.ndarray, graph: PointGraph, mask: np.ndarray
     reach = LIP_REACH * graph.spacing
     xi = xyz[idx].astype(np.float64)  # only the region's and the nearby points in float64: this runs on every click
     lo, hi = xi.min(axis=0) - 2 * reach, xi.max(axis=0) + 2 * reach
-    near = np.flatnonzero(np.all((xyz >= lo) & (xyz <= hi), axis=1) & free & ~mask)
+    near = _in_box(xyz, lo, hi, free & ~mask)
     near = near[np.abs(normal[near].astype(np.float64) @ axis) > 0.9]
     if not len(near):
         return out
@@ -677,6 +677,24 @@ def lip(xyz: np.ndarray, normal: np.ndarray, graph: PointGraph, mask: np.ndarray
         near = near[share[comp] <= 0.5]
     out[near] = True
     return out
+
+
+def _in_box(xyz: np.ndarray, lo: np.ndarray, hi: np.ndarray, among: np.ndarray) -> np.ndarray:
+    """np.flatnonzero(np.all((xyz >= lo) & (xyz <= hi), axis=1) & among) for float64 `lo`, `hi`,
+    one axis at a time on the points still in, and for float32 `xyz` in float32 with the bounds
+    rounded inwards (x >= lo exactly where x >= the least float32 >= lo): a click ran the
+    float64 test over every point of the scan."""
+    if xyz.dtype == np.float32:
+        lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
+        lo32 = np.where(lo32.astype(np.float64) < lo, np.nextafter(lo32, np.float32(np.inf)), lo32)
+        hi32 = np.where(hi32.astype(np.float64) > hi, np.nextafter(hi32, np.float32(-np.inf)), hi32)
+        lo, hi = lo32, hi32
+    col = xyz[:, 0]
+    idx = np.flatnonzero((col >= lo[0]) & (col <= hi[0]) & among)
+    for axis in (1, 2):
+        col = xyz[idx, axis]
+        idx = idx[(col >= lo[axis]) & (col <= hi[axis])]
+    return idx
 
 
 def _fast_tree(points: np.ndarray) -> cKDTree:

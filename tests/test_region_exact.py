@@ -48,3 +48,17 @@ def test_facing_near_drops_only_points_lip_drops():
     same[ok] = np.einsum("ij,ij->i", normal[facing[ok]], normal[region[j[ok]]]) > 0.9
     assert set(facing[same]) <= set(kept)  # every point lip could keep is still there
     assert len(kept) < len(facing)  # and the prefilter did drop some
+
+
+def test_in_box_matches_the_float64_test():
+    rng = np.random.default_rng(3)
+    xyz = rng.uniform(-1, 1, (5000, 3)).astype(np.float32)
+    among = rng.random(5000) < 0.7
+    for _ in range(20):
+        lo = xyz[rng.integers(5000)].astype(np.float64) - rng.uniform(0, 0.5, 3)
+        hi = lo + rng.uniform(0, 1, 3)
+        lo[0] = float(xyz[rng.integers(5000), 0])  # bounds on a point, and between two floats
+        hi[1] = np.nextafter(float(xyz[rng.integers(5000), 1]), -2.0)
+        want = np.flatnonzero(np.all((xyz >= lo) & (xyz <= hi), axis=1) & among)
+        assert np.array_equal(rg._in_box(xyz, lo, hi, among), want)
+        assert np.array_equal(rg._in_box(xyz.astype(np.float64), lo, hi, among), want)
