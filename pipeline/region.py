@@ -141,6 +141,26 @@ capped by the path through the point nearest its middle (door capacity 202 -> 14
 median 0.59 -> 0.54: weaker than the walls); walls from all points' 8 nearest (about the same
 cuts, twice the CPU); edge triangle support (leaking edges cross with as many triangles as
 interior ones).
+
+Speed, with every result unchanged (s8h12l; per-click (ins, sem) hashes of `traj.py`-style runs
+from nothing, old main vs this code, equal on Table_23372, StorageFurniture_45261,
+Refrigerator_10797, Oven_101808, Bottle_3517 and the bench's Chair / Table / StorageFurniture at
+300k on both graphs; point_graph and every Level equal). `lip`'s nearest-region-point queries were
+most of a large click: a point facing one way keeps its nearest region point only where that one
+faces it, so points with no region point facing their way within reach are dropped first
+(`_facing_near`; a seat's underside, 16 spacings off, was half of them), and the rest are asked of
+a 64-leaf midpoint tree (`_nearest`; the default tree answers ties); its box test runs one axis at
+a time in float32 with exactly rounded bounds (`_in_box`). `near_instance` settles most points on a
+voxel sample of the instance (`_within`). `walls` queries only the edge midpoints whose grid cube
+touches a wall point's (`_maybe_within`). Measured CPU, old and new run side by side on the loaded
+machine (load average about 9 on 2 cores, so the absolute numbers are high), bench demo shapes at
+300k: summed click CPU over the labeling, full graph Chair 8.1 -> 4.2 s, Table 7.2 -> 4.8 s,
+StorageFurniture 0.43 -> 0.38 s; sampled Chair 0.50 -> 0.43 s, Table 1.66 -> 1.34 s; median click
+full Chair 76 -> 72 ms, Table 64 -> 47, StorageFurniture 19 -> 20; sampled 16.5 -> 14.5, 30.9 ->
+24.6, 12.4 -> 12.9; graph + levels full Chair 7.9 -> 7.1 s, Table 6.5 -> 5.1, StorageFurniture 4.9
+-> 3.9. The heavy clicks are what fell (`lip` 2.6x, `near_instance` 5x less CPU over the Chair's
+clicks); what is left in a large click is `lip`'s queries of points that do lie near the region
+and `refine_points`' walker.
 """
 
 from __future__ import annotations
