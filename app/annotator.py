@@ -40,6 +40,11 @@ FRESH_BELOW = 0.5  # a proposed instance this far off (IoU) is not continued: th
 COPIES = False  # press "Label copies" after the first instance of a part that has more (off: see pipeline.repeats)
 COPIES_DONE = True  # press only when that first instance reached the target IoU (not when capped)
 COPIES_MIN_CLICKS = 3  # press only when that first instance took at least this many clicks (an expensive part)
+COPIES_COVERED = 0.9  # press only for a remaining instance no unclaimed instance covers at this IoU (FRESH_BELOW: a proposal it would continue)
+COPIES_LIKE = (0.0, float("inf"))  # ... whose size over the labeled instance's lies in this range (a user sees it looks alike)
+COPIES_FREE = 0.0  # ... and of which at least this share is free for a copy (unlabeled or only proposed)
+COPIES_POINTS = (0, 1.0)  # press only for a labeled instance of at least this many points and at most this share of the scan
+COPIES_UNDO = 0.0  # after a press, Undo it (one more click) when its junk copies outnumber this many times its good ones (0: never)
 JUNK_MODE = "remove"  # "negative": Ctrl-clicks on a junk instance; "remove": the Remove tool (one click)
 
 
@@ -81,11 +86,16 @@ def annotate_regions(session, gt_sem: np.ndarray, gt_ins: np.ndarray, edges: np.
         if instance is not None:
             claimed.add(int(instance))
         clicks = len(ious) - 1
-        if instance is not None and part not in pressed and _wants_copies(session, gt_sem, gt_ins, part, done, claimed, ious, target):
+        if instance is not None and part not in pressed and _wants_copies(
+            session, gt_sem, gt_ins, part, done, claimed, ious, target, int((session.ins == instance).sum()),
+        ):
             pressed.add(part)
-            session.repeat(int(instance))  # "Label copies": one press, counted as one click
+            ids = session.repeat(int(instance))  # "Label copies": one press, counted as one click
             clicks += 1
             out.presses += 1
+            if COPIES_UNDO and ids and _junk(session, gt_sem, gt_ins, part, done, ids) > COPIES_UNDO * _good(session, gt_sem, gt_ins, part, done, ids):
+                session.undo()  # more junk to remove than copies worth keeping: one Undo press
+                clicks += 1
         out.clicks += clicks
         out.instance_clicks.append(clicks)
         for t in THRESHOLDS:
@@ -154,23 +164,44 @@ def _farthest(xyz: np.ndarray, edges: np.ndarray, inside: np.ndarray, outside: n
     return best_k
 
 
-def _wants_copies(session, gt_sem, gt_ins, part: int, done: set[int], claimed: set[int], ious: list[float], target: float) -> bool:
+def _wants_copies(
+    session, gt_sem, gt_ins, part: int, done: set[int], claimed: set[int], ious: list[float], target: float, size: int = 0,
+) -> bool:
     """Whether the annotator presses "Label copies" after the first instance of `part` (COPIES and
-    its conditions; a choice, so it may read the ground truth)."""
+    its conditions; a choice, so it may read the ground truth); `size`: the labeled instance's points."""
     if not COPIES or (COPIES_DONE and ious[-1] < target) or len(ious) - 1 < COPIES_MIN_CLICKS:
         return False
-    return _unfinished(session, gt_sem, gt_ins, part, done, claimed, target)
+    if size and not COPIES_POINTS[0] <= size <= COPIES_POINTS[1] * len(gt_ins):
+        return False
+    return _unfinished(session, gt_sem, gt_ins, part, done, claimed, COPIES_COVERED, size)
 
 
-def _unfinished(session, gt_sem, gt_ins, part: int, done: set[int], claimed: set[int], target: float) -> bool:
+def _unfinished(session, gt_sem, gt_ins, part: int, done: set[int], claimed: set[int], target: float, size: int = 0) -> bool:
     """Whether a ground-truth instance of `part` not yet labeled is under `target` IoU with every
-    unclaimed instance (the annotator's choice to press "Label copies": it may read the truth)."""
+    unclaimed instance (the annotator's choice to press "Label copies": it may read the truth),
+    its size over `size` lies in COPIES_LIKE and COPIES_FREE of it is free for a copy."""
+    free = (session.ins < 0) | ~getattr(session, "confirmed", np.zeros(len(session.ins), bool))
     for g in set(np.unique(gt_ins[(gt_sem == part) & (gt_ins >= 0)]).tolist()) - done:
         truth = gt_ins == g
+        if size and not COPIES_LIKE[0] <= truth.sum() / size <= COPIES_LIKE[1]:
+            continue
+        if free[truth].mean() < COPIES_FREE:
+            continue
         best = _best_instance(session, truth, part, claimed)
         if best is None or _iou(session.ins == best, truth) < target:
             return True
     return False
+
+
+def _good(session, gt_sem, gt_ins, part: int, done: set[int], ids: list[int]) -> int:
+    """How many of the copies `ids` the annotator would continue: each matches a ground-truth
+    instance of `part` not yet labeled at IoU >= FRESH_BELOW."""
+    rest = set(np.unique(gt_ins[(gt_sem == part) & (gt_ins >= 0)]).tolist()) - done
+    return sum(any(_iou(session.ins == i, gt_ins == g) >= FRESH_BELOW for g in rest) for i in ids)
+
+
+def _junk(session, gt_sem, gt_ins, part: int, done: set[int], ids: list[int]) -> int:
+    return len(ids) - _good(session, gt_sem, gt_ins, part, done, ids)
 
 
 def _best_instance(session, truth: np.ndarray, part: int, claimed: set[int]) -> int | None:

@@ -23,12 +23,15 @@ from pipeline.scan import Scan
 from pipeline.segmentation import Segmentation
 from pipeline.region import RegionCache, compute_levels, negative_region, part_logodds, positive_region
 from pipeline.region import region as region_of
-from pipeline.repeats import find_copies
+from pipeline.repeats import find_copies, finish_copies
 import pipeline.region as region_mod
 from pipeline.superpoints import Superpoints
 
 Recut = Callable[[Scan, float], Superpoints]  # (scan, reg) -> superpoints
 REPEAT_OVER_PROPOSED = True  # "Label copies" may take points of proposals not yet confirmed
+REPEAT_SOLVE = False  # ... and finishes each copy on the region graph: a solve seeded at its core, the copy as its base
+REPEAT_AGREE = 0.6  # ... keeping the solved region only where it agrees with the copy this much (IoU)
+REPEAT_DROP = False  # ... and dropping a copy it disagrees with (the region graph sees no part there)
 
 
 @dataclass(frozen=True)
@@ -241,6 +244,12 @@ class EditSession(History):
             part = int(self.sem[held][0])
             free = ((self.ins < 0) | (~self.confirmed & REPEAT_OVER_PROPOSED)) & ~held
             copies = find_copies(self.scan.xyz, self.scan.normal, held, free, rgb=self.scan.rgb)
+            if copies and REPEAT_SOLVE:  # each copy as a click at its core would select it (pipeline.repeats)
+                graph, levels = self._regions.get(self.scan, self.levels or [self.superpoints])
+                other = np.where((self.ins >= 0) & ~free, np.where(self.confirmed, 1.0, region_mod.PROPOSED), 0.0)
+                logodds = None if self.probabilities is None else part_logodds(self.probabilities, part)
+                price = self.seeds[instance].price if instance in self.seeds else None
+                copies = finish_copies(graph, levels, self.scan.xyz, copies, held, free, other, logodds, price, REPEAT_AGREE, REPEAT_DROP)
             if not copies:
                 return []
             first = self._new_instance()

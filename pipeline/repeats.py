@@ -281,3 +281,44 @@ def _continuation(xyz, normal, mask, spacing, lo, hi, sample: int = 300) -> floa
         flat = np.abs((xyz[o] - xyz[p]) @ normal[p]) < 0.3 * spacing
         runs += bool(np.any(flat & (normal[o] @ normal[p] > 0.95)))
     return runs / len(pts)
+
+
+def finish_copies(
+    graph, levels, xyz: np.ndarray, copies: list[np.ndarray], held: np.ndarray, free: np.ndarray, other: np.ndarray,
+    logodds: np.ndarray | None = None, price: float | None = None, agree: float = 0.6, drop: bool = False,
+) -> list[np.ndarray]:
+    """Each copy as the region graph sees it: the region (pipeline.region.region) a click at the
+    copy's core selects, at the template's size `price` (None: its own sweep), with the copy as a
+    proposal's base (what a first click on a proposal gets), the template `held`, the other
+    copies and `other` (N,) (other instances' weights) kept out, within the `free` points. So a
+    copy's border follows the scan's creases rather than the placed template's. Where the solved
+    region agrees with the copy under `agree` (IoU) the copy is kept as found (`drop`: left out)."""
+    from pipeline.region import region
+
+    out: list[np.ndarray] = []
+    for k, copy in enumerate(copies):
+        rest = [c for j, c in enumerate(copies) if j != k] + out
+        mine = np.maximum(np.asarray(other, np.float64), held.astype(np.float64))
+        if rest:
+            mine[np.any(rest, axis=0)] = 1.0
+        mask, _ = region(graph, levels, np.array([_core(xyz, copy)]), np.zeros(0, np.int64), copy, mine, logodds, price)
+        allowed = free & ~held & (~np.any(out, axis=0) if out else True)
+        mask &= allowed
+        if (mask & copy).sum() / max((mask | copy).sum(), 1) >= agree:
+            out.append(mask)
+        elif not drop:
+            out.append(copy & allowed)
+    return [c for c in out if c.any()]
+
+
+def _core(xyz: np.ndarray, mask: np.ndarray, sample: int = 2000) -> int:
+    """The point of `mask` farthest from the points near it outside it: where a user clicks to
+    mean the whole region."""
+    idx = np.flatnonzero(mask)
+    lo, hi = xyz[idx].min(axis=0), xyz[idx].max(axis=0)
+    pad = 0.25 * float(np.max(hi - lo)) + 1e-6
+    near = np.all((xyz >= lo - pad) & (xyz <= hi + pad), axis=1) & ~mask
+    cand = idx if len(idx) <= sample else idx[:: len(idx) // sample + 1]
+    if not near.any():
+        return int(cand[np.argmin(np.linalg.norm(xyz[cand] - xyz[idx].mean(axis=0), axis=1))])
+    return int(cand[np.argmax(cKDTree(xyz[near]).query(xyz[cand])[0])])

@@ -175,3 +175,65 @@ def test_the_annotator_presses_label_copies_only_when_it_can_help(monkeypatch):
     assert not wants([0.0, 0.5]) and wants([0.0, 0.5, 0.95])  # capped under the target: no press
     monkeypatch.setattr(annotator, "COPIES_MIN_CLICKS", 3)
     assert not wants([0.0, 0.95]) and wants([0.0, 0.3, 0.6, 0.95])  # a cheap part: no press
+
+
+def test_a_sloppy_copy_is_finished_on_the_region_graph():
+    """A copy that missed a corner of box B and took a strip of box A's top becomes box B: the
+    region a click at its core selects, the copy as its base (finish_copies)."""
+    from pipeline import region as rg
+    from pipeline.repeats import finish_copies
+    from tests.test_region import superpoints_of, two_boxes
+
+    scan, which, patch = two_boxes()
+    graph = rg.point_graph(scan)
+    levels = [rg.level(graph, superpoints_of(scan, patch))]
+    b = which == 1
+    x = scan.xyz
+    lo, hi = x[b].min(axis=0), x[b].max(axis=0)
+    at = (x - lo) / (hi - lo)  # box B's own frame: 0..1 on each axis
+    copy = (b & ~((at[:, 0] > 0.7) & (at[:, 1] > 0.7))) | ((which == 0) & (at[:, 1] > -0.05) & (at[:, 0] < -0.1))
+    assert 0.6 < iou(copy, b) < 0.85
+    held = np.zeros(scan.n, bool)
+    free = ~held
+    other = np.zeros(scan.n)
+    got = finish_copies(graph, levels, x, [copy], held, free, other)
+    assert len(got) == 1 and iou(got[0], b) > 0.95
+    strict = finish_copies(graph, levels, x, [copy], held, free, other, agree=0.99)  # it disagrees: the copy as found
+    assert len(strict) == 1 and (strict[0] == copy).all()
+    assert finish_copies(graph, levels, x, [copy], held, free, other, agree=0.99, drop=True) == []
+    taken = b & (at[:, 0] < 0.3)  # points not free are never taken
+    got = finish_copies(graph, levels, x, [copy], held, ~taken, other, agree=0.0)
+    assert not (got[0] & taken).any()
+
+
+def test_the_annotator_skips_presses_a_user_would_not_make(monkeypatch):
+    import app.annotator as annotator
+    from types import SimpleNamespace
+
+    gt_sem = np.array([0] * 10 + [0] * 10 + [0] * 30, np.int32)  # a part of three instances: 10, 10 and 30 points
+    gt_ins = np.array([0] * 10 + [1] * 10 + [2] * 30, np.int32)
+    session = SimpleNamespace(sem=np.where(gt_ins == 0, 0, -1), ins=np.where(gt_ins == 0, 5, -1), confirmed=gt_ins == 0)
+    wants = lambda size, done={0}: annotator._wants_copies(session, gt_sem, gt_ins, 0, set(done), {5}, [0.0, 0.3, 0.6, 0.95], 0.9, size)
+    for name, value in (("COPIES", True), ("COPIES_DONE", True), ("COPIES_MIN_CLICKS", 3)):
+        monkeypatch.setattr(annotator, name, value)
+    assert wants(10)
+    monkeypatch.setattr(annotator, "COPIES_LIKE", (0.7, 1.4))
+    assert wants(10) and not wants(10, done={0, 1})  # the one left (30 points) does not look alike
+    monkeypatch.setattr(annotator, "COPIES_LIKE", (0.0, float("inf")))
+    monkeypatch.setattr(annotator, "COPIES_POINTS", (20, 1.0))
+    assert not wants(10)  # too small a part to have a findable shape
+    monkeypatch.setattr(annotator, "COPIES_POINTS", (0, 0.1))
+    assert not wants(10) and wants(5)  # a part this big (a tabletop) does not repeat
+    monkeypatch.setattr(annotator, "COPIES_POINTS", (0, 1.0))
+    session.ins = np.where(gt_ins == 0, 5, np.where(gt_ins == 1, 6, 7))  # proposals over instances 1 and 2 at IoU 0.6
+    session.ins[np.flatnonzero(gt_ins == 1)[:4]] = -1
+    session.ins[np.flatnonzero(gt_ins == 2)[:12]] = -1
+    session.sem = np.where(session.ins >= 0, 0, -1)
+    monkeypatch.setattr(annotator, "COPIES_COVERED", 0.9)
+    assert wants(10)  # under the target: worth a press
+    monkeypatch.setattr(annotator, "COPIES_COVERED", 0.5)
+    assert not wants(10)  # the proposal will be continued anyway
+    monkeypatch.setattr(annotator, "COPIES_COVERED", 0.9)
+    session.confirmed = session.ins >= 0
+    monkeypatch.setattr(annotator, "COPIES_FREE", 0.5)
+    assert not wants(10)  # most of it is taken by a confirmed instance: a copy has no room
