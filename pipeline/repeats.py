@@ -62,6 +62,8 @@ APART = 0.3  # boxes of two copies (or a copy and the template) overlap at most 
 FILL = 0.15  # a copy may fill its box this much less than the template fills its own
 CONTEXT = 0.45  # a copy's border may run on smoothly this much more often than the template's
 COLOR_GAP = 20.0  # a copy's mean colour lies this near the template's (RGB 0-255, Euclidean)
+FLAT = 0.8  # a template whose mean normal is this long faces one way (a drawer front, a door panel) ...
+FACING = -2.0  # ... and its copies face that way too: their mean normals agree this much (cos; -2: off)
 TEMPLATE = 300  # template points scored
 ANCHORS = 40  # template points that vote
 SAMPLE = 4000  # free points that vote
@@ -209,6 +211,8 @@ def _accept(xyz, normal, mask, free, inst, candidates, spacing, near, rgb=None) 
     own = _continuation(xyz, normal, mask, spacing, *own_box)
     own_fill = _fill(xyz, mask, *own_box)
     colour = None if rgb is None else np.asarray(rgb, np.float64)
+    facing = normal[inst].mean(axis=0)
+    facing = facing / np.linalg.norm(facing) if np.linalg.norm(facing) >= FLAT else None
     taken = mask.copy()
     boxes = [(xyz[inst].min(axis=0) - near, xyz[inst].max(axis=0) + near)]  # the template's, then each copy's
     tried: list[tuple[np.ndarray, np.ndarray]] = []
@@ -233,6 +237,8 @@ def _accept(xyz, normal, mask, free, inst, candidates, spacing, near, rgb=None) 
             continue
         if colour is not None and np.linalg.norm(colour[copy].mean(axis=0) - colour[inst].mean(axis=0)) > COLOR_GAP:
             continue
+        if facing is not None and normal[copy].mean(axis=0) @ facing < FACING * np.linalg.norm(normal[copy].mean(axis=0)):
+            continue  # a flat part repeats facing its way (drawer fronts, doors), not on a panel round the corner
         if _fill(xyz, copy, lo + near, hi - near) < own_fill - FILL:
             continue
         if _continuation(xyz, normal, copy, spacing, lo + near, hi - near) > own + CONTEXT:

@@ -237,3 +237,21 @@ def test_the_annotator_skips_presses_a_user_would_not_make(monkeypatch):
     session.confirmed = session.ins >= 0
     monkeypatch.setattr(annotator, "COPIES_FREE", 0.5)
     assert not wants(10)  # most of it is taken by a confirmed instance: a copy has no room
+
+
+def test_a_flat_part_repeats_facing_its_way_only(monkeypatch):
+    """Drawer fronts repeat facing the front: the same plate on a panel facing up is junk (FACING)."""
+    import pipeline.repeats as repeats
+
+    rng = np.random.default_rng(3)
+    front = box((0, 0, 0), (0.4, 0.15, 0.006), rng, skip={(2, 0)})  # a thin plate, its glued back unseen
+    beside = box((0.6, 0, 0), (1.0, 0.15, 0.006), rng, skip={(2, 0)})  # its copy beside it
+    turn = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], float)  # about the x axis: facing +z -> +y
+    up = box((0, 0, 0), (0.4, 0.15, 0.006), rng, skip={(2, 0)})
+    up = (up[0] @ turn.T + (0, -0.5, 0.3), up[1] @ turn.T)  # the same plate lying on a panel, facing up
+    xyz, normal, label = scene([front, beside, up])
+    found = lambda: sorted(max((1, 2), key=lambda k: iou(c, label == k)) for c in find_copies(xyz, normal, label == 0, label != 0))  # noqa: E731
+    monkeypatch.setattr(repeats, "FACING", -2.0)
+    assert found() == [1, 2]
+    monkeypatch.setattr(repeats, "FACING", 0.7)
+    assert found() == [1]
