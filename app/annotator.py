@@ -19,7 +19,17 @@ part not yet labeled at the target, the annotator presses it once, and that pres
 as one click (conservative: it is one more action than a part choice). The copies it makes are
 then continued like proposals by the part's later instances; a copy that matches nothing is
 removed as junk (one click each), and one that took another part's points costs clicks there.
-Only the choice to press reads the ground truth; what the press does does not.
+Only the choice to press reads the ground truth; what the press does does not. It presses only
+where a user would see a copy to gain (measured, s8h12c): the labeled instance is a small part
+(COPIES_POINTS: 200 points to 5% of the scan; no tabletops, doors or drawers, whose copies at IoU
+0.84-0.87 cost more to finish than a fresh one, nor handles too small to match), and a remaining
+instance of the part looks alike (COPIES_LIKE: its size 0.7-1.4 times), is free for a copy
+(COPIES_FREE) and has no proposal the annotator would continue (COPIES_COVERED = FRESH_BELOW).
+From nothing (`/tmp/s8h12r/traj.py`, clicks with presses and junk removals): tuning set off 715
+-> on 714 (10 presses), held-out 1110 -> 1083 (6.81 -> 6.64 a instance; 5 presses, the legs of
+Table_28164 / _32932 / _33457); with a store (4+ stored replays) 1075 -> 1081, every loss a
+press that found nothing. So COPIES stays off (COPIES_UNDO, an Undo press after a junk-heavy one,
+lost the real copies with the junk: tuning 731 vs 734 pressing alone, not kept).
 """
 
 from __future__ import annotations
@@ -40,10 +50,10 @@ FRESH_BELOW = 0.5  # a proposed instance this far off (IoU) is not continued: th
 COPIES = False  # press "Label copies" after the first instance of a part that has more (off: see pipeline.repeats)
 COPIES_DONE = True  # press only when that first instance reached the target IoU (not when capped)
 COPIES_MIN_CLICKS = 3  # press only when that first instance took at least this many clicks (an expensive part)
-COPIES_COVERED = 0.9  # press only for a remaining instance no unclaimed instance covers at this IoU (FRESH_BELOW: a proposal it would continue)
-COPIES_LIKE = (0.0, float("inf"))  # ... whose size over the labeled instance's lies in this range (a user sees it looks alike)
-COPIES_FREE = 0.0  # ... and of which at least this share is free for a copy (unlabeled or only proposed)
-COPIES_POINTS = (0, 1.0)  # press only for a labeled instance of at least this many points and at most this share of the scan
+COPIES_COVERED = 0.5  # press only for a remaining instance no unclaimed instance covers at this IoU (FRESH_BELOW: a proposal it would continue)
+COPIES_LIKE = (0.7, 1.4)  # ... whose size over the labeled instance's lies in this range (a user sees it looks alike)
+COPIES_FREE = 0.5  # ... and of which at least this share is free for a copy (unlabeled or only proposed)
+COPIES_POINTS = (200, 0.05)  # press only for a labeled instance of at least this many points and at most this share of the scan
 COPIES_UNDO = 0.0  # after a press, Undo it (one more click) when its junk copies outnumber this many times its good ones (0: never)
 JUNK_MODE = "remove"  # "negative": Ctrl-clicks on a junk instance; "remove": the Remove tool (one click)
 

@@ -40,6 +40,19 @@ Measured (fused PartNet-Mobility scans, 50k points):
   clicks anyway); most presses still find nothing and cost a click. COPIES stays off: it
   gains on legs (from nothing on the held-out set, and Table with a store) and loses on doors
   and drawers (Oven, StorageFurniture, Refrigerator with a store); the lead's call.
+- after walls/BAND (main 7aee14f; s8h12c; from nothing `traj.py $TUNE|$HELD COPIES=...`, store
+  `MIN_STORED=4 ... rp.py /tmp/h12p/cap_C hand COPIES=...`; total clicks, presses and junk
+  removals included): COPIES off: tuning 715 (97 instances), held-out 1110 (163); store Refrigerator
+  112, Oven 142, StorageFurniture 180, Table 641 (1075). Pressing as before (COPIES=True alone):
+  734, 1115; 115, 148, 201, 655 (1119). Most presses found nothing; a flat drawer front's press
+  on Table_23372 made 9 junk copies on the body's back, bottom and side panels (all facing another
+  way: FACING keeps them out) beside its one real copy; door copies at IoU 0.84-0.87 cost more to
+  finish than a fresh door (Oven_101924's +19). With FACING 0.7 and the annotator's press
+  conditions (app.annotator COPIES_POINTS, _COVERED, _LIKE, _FREE: no doors, tabletops or handles):
+  tuning 714, held-out see app.annotator; store 113, 144, 182, 642 (1081: +6, each a press that
+  found nothing: knobs, handles, a door). `finish_copies` (REPEAT_SOLVE, off): on the
+  StorageFurniture store replays with the old press rule 201 -> 198 (a drawer copy 0.55 -> 0.71,
+  a door 0.87 -> 0.89), from nothing one door 0.85 -> 0.59; not measured further.
 - latency (`/tmp/s8h12r/lat.py`, loaded machine): 0.77-0.95 s CPU on a 50k fused scan,
   0.68-0.76 s on a 300k demo scan (the search subsamples to WORK points).
 Plain numpy and scipy's cKDTree: open3d's registration refines one pose at a time, and here
@@ -63,7 +76,7 @@ FILL = 0.15  # a copy may fill its box this much less than the template fills it
 CONTEXT = 0.45  # a copy's border may run on smoothly this much more often than the template's
 COLOR_GAP = 20.0  # a copy's mean colour lies this near the template's (RGB 0-255, Euclidean)
 FLAT = 0.8  # a template whose mean normal is this long faces one way (a drawer front, a door panel) ...
-FACING = -2.0  # ... and its copies face that way too: their mean normals agree this much (cos; -2: off)
+FACING = 0.7  # ... and its copies face that way too: their mean normals agree this much (cos; -2: off)
 TEMPLATE = 300  # template points scored
 ANCHORS = 40  # template points that vote
 SAMPLE = 4000  # free points that vote

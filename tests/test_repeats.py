@@ -164,6 +164,7 @@ def test_the_annotator_presses_label_copies_only_when_it_can_help(monkeypatch):
     monkeypatch.setattr(annotator, "COPIES_DONE", False)
     monkeypatch.setattr(annotator, "COPIES_MIN_CLICKS", 0)
     monkeypatch.setattr(annotator, "COPIES", False)
+    monkeypatch.setattr(annotator, "COPIES_COVERED", 0.9)
     assert not wants([0.0, 1.0])
     monkeypatch.setattr(annotator, "COPIES", True)
     assert wants([0.0, 1.0])  # instance 1 of the part is still unlabeled
@@ -214,7 +215,8 @@ def test_the_annotator_skips_presses_a_user_would_not_make(monkeypatch):
     gt_ins = np.array([0] * 10 + [1] * 10 + [2] * 30, np.int32)
     session = SimpleNamespace(sem=np.where(gt_ins == 0, 0, -1), ins=np.where(gt_ins == 0, 5, -1), confirmed=gt_ins == 0)
     wants = lambda size, done={0}: annotator._wants_copies(session, gt_sem, gt_ins, 0, set(done), {5}, [0.0, 0.3, 0.6, 0.95], 0.9, size)
-    for name, value in (("COPIES", True), ("COPIES_DONE", True), ("COPIES_MIN_CLICKS", 3)):
+    neutral = (("COPIES_LIKE", (0.0, float("inf"))), ("COPIES_POINTS", (0, 1.0)), ("COPIES_COVERED", 0.9), ("COPIES_FREE", 0.0))
+    for name, value in (("COPIES", True), ("COPIES_DONE", True), ("COPIES_MIN_CLICKS", 3)) + neutral:
         monkeypatch.setattr(annotator, name, value)
     assert wants(10)
     monkeypatch.setattr(annotator, "COPIES_LIKE", (0.7, 1.4))
