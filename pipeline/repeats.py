@@ -40,6 +40,19 @@ Measured (fused PartNet-Mobility scans, 50k points):
   clicks anyway); most presses still find nothing and cost a click. COPIES stays off: it
   gains on legs (from nothing on the held-out set, and Table with a store) and loses on doors
   and drawers (Oven, StorageFurniture, Refrigerator with a store); the lead's call.
+- after walls/BAND (main 7aee14f; s8h12c; from nothing `traj.py $TUNE|$HELD COPIES=...`, store
+  `MIN_STORED=4 ... rp.py /tmp/h12p/cap_C hand COPIES=...`; total clicks, presses and junk
+  removals included): COPIES off: tuning 715 (97 instances), held-out 1110 (163); store Refrigerator
+  112, Oven 142, StorageFurniture 180, Table 641 (1075). Pressing as before (COPIES=True alone):
+  734, 1115; 115, 148, 201, 655 (1119). Most presses found nothing; a flat drawer front's press
+  on Table_23372 made 9 junk copies on the body's back, bottom and side panels (all facing another
+  way: FACING keeps them out) beside its one real copy; door copies at IoU 0.84-0.87 cost more to
+  finish than a fresh door (Oven_101924's +19). With FACING 0.7 and the annotator's press
+  conditions (app.annotator COPIES_POINTS, _COVERED, _LIKE, _FREE: no doors, tabletops or handles):
+  tuning 714, held-out see app.annotator; store 113, 144, 182, 642 (1081: +6, each a press that
+  found nothing: knobs, handles, a door). `finish_copies` (REPEAT_SOLVE, off): on the
+  StorageFurniture store replays with the old press rule 201 -> 198 (a drawer copy 0.55 -> 0.71,
+  a door 0.87 -> 0.89), from nothing one door 0.85 -> 0.59; not measured further.
 - latency (`/tmp/s8h12r/lat.py`, loaded machine): 0.77-0.95 s CPU on a 50k fused scan,
   0.68-0.76 s on a 300k demo scan (the search subsamples to WORK points).
 Plain numpy and scipy's cKDTree: open3d's registration refines one pose at a time, and here
@@ -62,6 +75,8 @@ APART = 0.3  # boxes of two copies (or a copy and the template) overlap at most 
 FILL = 0.15  # a copy may fill its box this much less than the template fills its own
 CONTEXT = 0.45  # a copy's border may run on smoothly this much more often than the template's
 COLOR_GAP = 20.0  # a copy's mean colour lies this near the template's (RGB 0-255, Euclidean)
+FLAT = 0.8  # a template whose mean normal is this long faces one way (a drawer front, a door panel) ...
+FACING = 0.7  # ... and its copies face that way too: their mean normals agree this much (cos; -2: off)
 TEMPLATE = 300  # template points scored
 ANCHORS = 40  # template points that vote
 SAMPLE = 4000  # free points that vote
@@ -209,6 +224,8 @@ def _accept(xyz, normal, mask, free, inst, candidates, spacing, near, rgb=None) 
     own = _continuation(xyz, normal, mask, spacing, *own_box)
     own_fill = _fill(xyz, mask, *own_box)
     colour = None if rgb is None else np.asarray(rgb, np.float64)
+    facing = normal[inst].mean(axis=0)
+    facing = facing / np.linalg.norm(facing) if np.linalg.norm(facing) >= FLAT else None
     taken = mask.copy()
     boxes = [(xyz[inst].min(axis=0) - near, xyz[inst].max(axis=0) + near)]  # the template's, then each copy's
     tried: list[tuple[np.ndarray, np.ndarray]] = []
@@ -233,6 +250,8 @@ def _accept(xyz, normal, mask, free, inst, candidates, spacing, near, rgb=None) 
             continue
         if colour is not None and np.linalg.norm(colour[copy].mean(axis=0) - colour[inst].mean(axis=0)) > COLOR_GAP:
             continue
+        if facing is not None and normal[copy].mean(axis=0) @ facing < FACING * np.linalg.norm(normal[copy].mean(axis=0)):
+            continue  # a flat part repeats facing its way (drawer fronts, doors), not on a panel round the corner
         if _fill(xyz, copy, lo + near, hi - near) < own_fill - FILL:
             continue
         if _continuation(xyz, normal, copy, spacing, lo + near, hi - near) > own + CONTEXT:
@@ -281,3 +300,44 @@ def _continuation(xyz, normal, mask, spacing, lo, hi, sample: int = 300) -> floa
         flat = np.abs((xyz[o] - xyz[p]) @ normal[p]) < 0.3 * spacing
         runs += bool(np.any(flat & (normal[o] @ normal[p] > 0.95)))
     return runs / len(pts)
+
+
+def finish_copies(
+    graph, levels, xyz: np.ndarray, copies: list[np.ndarray], held: np.ndarray, free: np.ndarray, other: np.ndarray,
+    logodds: np.ndarray | None = None, price: float | None = None, agree: float = 0.6, drop: bool = False,
+) -> list[np.ndarray]:
+    """Each copy as the region graph sees it: the region (pipeline.region.region) a click at the
+    copy's core selects, at the template's size `price` (None: its own sweep), with the copy as a
+    proposal's base (what a first click on a proposal gets), the template `held`, the other
+    copies and `other` (N,) (other instances' weights) kept out, within the `free` points. So a
+    copy's border follows the scan's creases rather than the placed template's. Where the solved
+    region agrees with the copy under `agree` (IoU) the copy is kept as found (`drop`: left out)."""
+    from pipeline.region import region
+
+    out: list[np.ndarray] = []
+    for k, copy in enumerate(copies):
+        rest = [c for j, c in enumerate(copies) if j != k] + out
+        mine = np.maximum(np.asarray(other, np.float64), held.astype(np.float64))
+        if rest:
+            mine[np.any(rest, axis=0)] = 1.0
+        mask, _ = region(graph, levels, np.array([_core(xyz, copy)]), np.zeros(0, np.int64), copy, mine, logodds, price)
+        allowed = free & ~held & (~np.any(out, axis=0) if out else True)
+        mask &= allowed
+        if (mask & copy).sum() / max((mask | copy).sum(), 1) >= agree:
+            out.append(mask)
+        elif not drop:
+            out.append(copy & allowed)
+    return [c for c in out if c.any()]
+
+
+def _core(xyz: np.ndarray, mask: np.ndarray, sample: int = 2000) -> int:
+    """The point of `mask` farthest from the points near it outside it: where a user clicks to
+    mean the whole region."""
+    idx = np.flatnonzero(mask)
+    lo, hi = xyz[idx].min(axis=0), xyz[idx].max(axis=0)
+    pad = 0.25 * float(np.max(hi - lo)) + 1e-6
+    near = np.all((xyz >= lo - pad) & (xyz <= hi + pad), axis=1) & ~mask
+    cand = idx if len(idx) <= sample else idx[:: len(idx) // sample + 1]
+    if not near.any():
+        return int(cand[np.argmin(np.linalg.norm(xyz[cand] - xyz[idx].mean(axis=0), axis=1))])
+    return int(cand[np.argmax(cKDTree(xyz[near]).query(xyz[cand])[0])])
