@@ -4,6 +4,7 @@ click one superpoint, undo, push. Screenshots land in the test's tmp folder (loo
 from __future__ import annotations
 
 import contextlib
+import json
 import shutil
 import time
 from typing import Iterator
@@ -13,7 +14,8 @@ import pytest
 
 from app.picking import Camera
 from app.server import Studio
-from pipeline.demo import write_demo_project
+from pipeline.atomic import atomic_write_bytes
+from pipeline.demo import generate, npz_bytes, write_demo_project
 
 CHROMIUM = shutil.which("chromium")
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"]
@@ -29,6 +31,20 @@ def wait_until(predicate, timeout: float, what: str):
             return
         time.sleep(0.2)
     raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def unlabeled_chair_project(tmp_path):
+    """(truth, screenshots folder): the demo project under tmp_path/demo with Chair_0 written again
+    without its labels (nothing labeled yet), and the truth scan to judge against."""
+    write_demo_project(tmp_path / "demo", points=20000)
+    truth = generate("Chair", seed=0, points=20000)
+    path = tmp_path / "demo" / "scans" / "Chair_0.npz"
+    atomic_write_bytes(path, npz_bytes(xyz=truth.xyz, rgb=truth.rgb, normal=truth.normal))
+    atomic_write_bytes(path.with_suffix(".json"), json.dumps({"category": "Chair", "parts": list(truth.parts)}).encode())
+    shots = tmp_path / "screenshots"
+    shots.mkdir()
+    print(f"screenshots: {shots}")
+    return truth, shots
 
 
 @contextlib.contextmanager

@@ -4,27 +4,15 @@ lands in the test's tmp folder (look at it)."""
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
-from test_browser import CHROMIUM, RENDER_WAIT_MS, studio_page, wait_until
-
-from pipeline.atomic import atomic_write_bytes
-from pipeline.demo import generate, npz_bytes, write_demo_project
+from test_browser import CHROMIUM, RENDER_WAIT_MS, studio_page, unlabeled_chair_project, wait_until
 
 pytestmark = [pytest.mark.browser, pytest.mark.skipif(CHROMIUM is None, reason="Debian chromium is not installed (apt install chromium)")]
 
 
 def test_label_copies_labels_the_other_legs(tmp_path):
-    write_demo_project(tmp_path / "demo", points=20000)
-    truth = generate("Chair", seed=0, points=20000)
-    path = tmp_path / "demo" / "scans" / "Chair_0.npz"
-    atomic_write_bytes(path, npz_bytes(xyz=truth.xyz, rgb=truth.rgb, normal=truth.normal))
-    atomic_write_bytes(path.with_suffix(".json"), json.dumps({"category": "Chair", "parts": list(truth.parts)}).encode())
-    shots = tmp_path / "screenshots"
-    shots.mkdir()
-    print(f"screenshots: {shots}")
+    truth, shots = unlabeled_chair_project(tmp_path)
     leg_part = truth.parts.index("leg")
     legs = [g for g in np.unique(truth.ins[truth.sem == leg_part])]
     with studio_page(tmp_path / "demo") as (studio, page):

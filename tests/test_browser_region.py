@@ -3,15 +3,11 @@ a whole leg. The screenshots land in the test's tmp folder (look at them)."""
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
-from test_browser import CHROMIUM, RENDER_WAIT_MS, studio_page, wait_until
+from test_browser import CHROMIUM, RENDER_WAIT_MS, studio_page, unlabeled_chair_project, wait_until
 
 from app.picking import Camera
-from pipeline.atomic import atomic_write_bytes
-from pipeline.demo import generate, npz_bytes, write_demo_project
 
 pytestmark = [pytest.mark.browser, pytest.mark.skipif(CHROMIUM is None, reason="Debian chromium is not installed (apt install chromium)")]
 
@@ -27,14 +23,7 @@ def visible_point_of(xyz: np.ndarray, uv: np.ndarray, depth: np.ndarray, mask: n
 
 
 def test_one_region_click_labels_a_whole_leg(tmp_path):
-    write_demo_project(tmp_path / "demo", points=20000)
-    truth = generate("Chair", seed=0, points=20000)  # Chair_0 without its labels: nothing labeled yet
-    path = tmp_path / "demo" / "scans" / "Chair_0.npz"
-    atomic_write_bytes(path, npz_bytes(xyz=truth.xyz, rgb=truth.rgb, normal=truth.normal))
-    atomic_write_bytes(path.with_suffix(".json"), json.dumps({"category": "Chair", "parts": list(truth.parts)}).encode())
-    shots = tmp_path / "screenshots"
-    shots.mkdir()
-    print(f"screenshots: {shots}")
+    truth, shots = unlabeled_chair_project(tmp_path)  # Chair_0 without its labels: nothing labeled yet
     with studio_page(tmp_path / "demo") as (studio, page):
         wait_until(lambda: any(v.session is not None and v.session.levels for v in studio.views.values()), 120, "the region levels")
         view = next(v for v in studio.views.values() if v.session is not None)
