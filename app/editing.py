@@ -3,6 +3,24 @@
 Plain Python over numpy, no viser: the UI, the tests and the simulated annotator run this same
 code. Every command takes the session lock (viser runs callbacks in a thread pool, and two tabs
 on one scan share one session), records a reversible change and schedules an autosave.
+
+A detector's part probabilities (8+ stored shapes: pipeline.confidence) enter a region click as
+log-odds that lower each point's size price by region.PROB times them; over 1 / PROB (3.3, p >
+0.966) a point's price is negative, so the cut takes it at any price wherever the graph joins it.
+The detector sees a part, not its instances: an oven click on one knob took the other knobs (the
+knob probability is high on all of them), IoU after one click 0.99 -> 0.14. LOGODDS_MAX caps them
+at 2.0. Measured (s9h12p) on start states captured from `partslip simulate` on main with 8+ stored
+(learned borders and probabilities as simulate gives them; `/tmp/s9h12p/diag.py`), total clicks:
+Oven 4 labelings, 26 instances (tuned on): 99 -> 74 (no probabilities 82, cap 1.0: 78, clip at
++-3.33: 80, only the negative side clipped at -2: 104); held out, StorageFurniture 4 labelings,
+12 instances: 37 -> 38 (its doors keep the pull: one click each); Bottle 4: 2 -> 2. Below 8
+stored, or from nothing, nothing changes (no probabilities).
+Tried for proposals and not kept (store replays `rp.py /tmp/h12p/cap_C hand`, 4-7 stored, Oven /
+Bottle / Refrigerator / StorageFurniture, main 142 / 46 / 112 / 180): the first click on a
+never-clicked proposal bounded like a further click (near_instance): 142 / 46 / 111 / 181; a
+Ctrl-click on one taking out only its own region, no re-solve from ANCHOR: with the former 145 /
+55 / 106 / 194; the annotator starting fresh below IoU 0.7 instead of 0.5: 145 / 48 / 107 / 186;
+its first click on a proposal on the proposal's own right part (accept it): 147 / 49 / 115 / 200.
 """
 
 from __future__ import annotations
@@ -32,6 +50,7 @@ REPEAT_OVER_PROPOSED = True  # "Label copies" may take points of proposals not y
 REPEAT_SOLVE = False  # ... and finishes each copy on the region graph: a solve seeded at its core, the copy as its base
 REPEAT_AGREE = 0.6  # ... keeping the solved region only where it agrees with the copy this much (IoU)
 REPEAT_DROP = False  # ... and dropping a copy it disagrees with (the region graph sees no part there)
+LOGODDS_MAX = 2.0  # a detector's per-point log-odds count in region clicks up to this (above 1 / region.PROB a point is free at any size price)
 
 
 @dataclass(frozen=True)
@@ -187,6 +206,8 @@ class EditSession(History):
             base[old.base] = True
             other = ((self.ins >= 0) & ~held) * np.where(self.confirmed, 1.0, region_mod.PROPOSED)
             logodds = None if self.probabilities is None else part_logodds(self.probabilities, part)
+            if logodds is not None and LOGODDS_MAX is not None:  # sure is cheap, never free: it sees the part, not the instance
+                logodds = np.minimum(logodds, LOGODDS_MAX)
             graph, levels = self._regions.get(self.scan, self.levels or [self.superpoints])
             removed = np.zeros(self.scan.n)  # +1: a Ctrl-click's region, kept out; -1: a click's, kept in
             removed[old.removed], removed[old.added] = 1.0, -1.0

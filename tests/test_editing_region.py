@@ -289,3 +289,20 @@ def test_a_further_click_in_a_missed_strip_adds_the_strip_not_the_flush_neighbou
         assert cKDTree(x[held]).query(x[new])[0].max() <= band * d + 1e-6  # within BAND times the click's distance of the instance
     else:  # without the band the click takes the whole superpoint, the neighbour with it
         assert new[far].all()
+
+
+@pytest.mark.parametrize("cap", [True, False])
+def test_a_part_the_detector_is_sure_of_everywhere_still_gives_one_instance_a_click(boxes, monkeypatch, cap):
+    """The detector sees a part, not its instances (an oven's knobs): p 0.999 on both boxes made
+    every point free at any size price, and a click on one took the other too."""
+    import app.editing as editing
+
+    monkeypatch.setattr(editing, "LOGODDS_MAX", editing.LOGODDS_MAX if cap else None)
+    scan, box, patch, sp = boxes
+    prob = np.zeros((scan.n, 2), np.float32)
+    prob[:, 0], prob[:, 1] = 0.999, 0.001
+    for b in (0, 1):
+        s = EditSession(scan, sp, parts=("knob", "body"))
+        s.set_probabilities(prob)
+        inst = s.region_click(int(seed_of(scan, front(box, patch, b))[0]), part=0)
+        assert (iou(s.ins == inst, box == b) > 0.97) == cap
