@@ -1,6 +1,6 @@
 """A border affinity learned from the store: where part instances meet, per point-graph edge.
 
-Why: the hand-made affinity of `pipeline.region.point_graph` (normal bend, concave crease, color,
+Why: the hand-made affinity of `pipeline.region_graph.point_graph` (normal bend, concave crease, color,
 gap) sees the grooves of flush drawers and door edges, but measured on StorageFurniture 10-25% of
 the edges that cross a ground-truth instance border keep an affinity above 0.5, and those join the
 two sides: at the finest superpoint level half the instances could not reach IoU 0.9 at all. A
@@ -64,7 +64,7 @@ from pipeline.scan import Scan
 from pipeline.superpoints import KNN_WORKERS, knn_edges
 
 SCALES = (10, 30)  # neighbourhood sizes (kNN) of the local shape features
-KNN = 10  # the point graph's neighbours (pipeline.region.point_graph's k): the edges a model learns on
+KNN = 10  # the point graph's neighbours (pipeline.region_graph.point_graph's k): the edges a model learns on
 PER_SCALE = 6  # point_context's columns per scale
 EDGE_ROWS = 300_000  # at most this many sampled edges over the stored shapes
 SHAPE_CROSS = 20_000  # per stored shape: at most this many edges crossing an instance border

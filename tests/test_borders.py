@@ -10,6 +10,7 @@ import numpy as np
 from app.editing import EditSession
 from pipeline import borders
 from pipeline import region as rg
+from pipeline import region_graph
 from pipeline.scan import make_scan
 from pipeline.superpoints import Superpoints, adjacency, knn_edges
 
@@ -54,7 +55,7 @@ def test_a_border_learned_from_a_labeled_copy_lets_one_click_select_one_front():
     copy, _ = flush_fronts(seam=0.8, width=1.6, seed=1)  # a stored shape: another size, another seam
     model = borders.fit([copy])
     learned = rg.point_graph(scan, borders=model)
-    assert np.quantile(learned.affinity[cross], 0.95) < rg.LEARNED_CREASE < np.median(learned.affinity[~cross])
+    assert np.quantile(learned.affinity[cross], 0.95) < region_graph.LEARNED_CREASE < np.median(learned.affinity[~cross])
     assert _click_left(scan, sp, None) < 0.8  # one click takes the straddling strip's side or nothing
     assert _click_left(scan, sp, model) > 0.95
 
@@ -92,7 +93,7 @@ def test_the_prototype_tune_learns_borders_from_the_store(tmp_path):
     assert model is not None
     scan = generate("StorageFurniture", seed=1, points=2500)
     graph = rg.point_graph(scan, borders=model)
-    assert graph.crease == rg.LEARNED_CREASE and (graph.affinity <= rg.point_graph(scan).affinity + 1e-12).all()
+    assert graph.crease == region_graph.LEARNED_CREASE and (graph.affinity <= rg.point_graph(scan).affinity + 1e-12).all()
 
 
 def test_a_stored_shape_keeps_its_border_context_so_a_cold_tune_does_not_compute_it(tmp_path, monkeypatch):

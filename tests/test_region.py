@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline import region as rg
+from pipeline import region_graph
 from pipeline.scan import make_scan
 from pipeline.superpoints import Superpoints, adjacency, knn_edges
 
@@ -222,9 +223,9 @@ def test_walls_cut_the_edges_across_a_flush_slit_and_next_to_nothing_on_plain_bo
     assert cut.mean() < 0.005, cut.mean()
 
 
-@pytest.mark.parametrize("wall", [rg.WALL, 1.0])
+@pytest.mark.parametrize("wall", [region_graph.WALL, 1.0])
 def test_one_click_selects_a_door_flush_in_its_frame_only_with_walls(monkeypatch, wall):
-    monkeypatch.setattr(rg, "WALL", wall)
+    monkeypatch.setattr(region_graph, "WALL", wall)
     scan, door = flush_door()
     graph = rg.point_graph(scan)
     one = np.zeros(scan.n, np.int32)  # one superpoint holds door and frame: only the slit tells them apart

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from pipeline import region as rg
+from pipeline import region_graph
 from pipeline.superpoints import compute_superpoints, voxel_sample
 from tests.test_region import iou, seed_of, superpoints_of, two_boxes
 
@@ -22,7 +23,7 @@ def big():
 def test_a_small_scan_keeps_the_whole_point_graph():
     scan, _, _ = two_boxes()
     graph = rg.point_graph(scan)
-    assert scan.n <= rg.SAMPLE_ABOVE and graph.sample is None and graph.n == scan.n
+    assert scan.n <= region_graph.SAMPLE_ABOVE and graph.sample is None and graph.n == scan.n
 
 
 def test_the_graph_of_a_large_scan_is_its_voxel_sample_and_every_point_has_a_node(big):
@@ -36,7 +37,7 @@ def test_the_graph_of_a_large_scan_is_its_voxel_sample_and_every_point_has_a_nod
 
 def test_a_click_on_a_large_scan_selects_the_box_on_every_point(big, monkeypatch):
     scan, box, patch, limit = big
-    monkeypatch.setattr(rg, "SAMPLE_ABOVE", limit)
+    monkeypatch.setattr(region_graph, "SAMPLE_ABOVE", limit)
     graph = rg.point_graph(scan)
     levels = [rg.level(graph, superpoints_of(scan, patch))]
     for b in (0, 1):
@@ -57,7 +58,7 @@ def test_a_click_on_a_large_scan_selects_the_box_on_every_point(big, monkeypatch
 
 def test_every_point_follows_a_node_of_its_own_superpoint(big, monkeypatch):
     scan, box, patch, limit = big
-    monkeypatch.setattr(rg, "SAMPLE_ABOVE", limit)
+    monkeypatch.setattr(region_graph, "SAMPLE_ABOVE", limit)
     graph = rg.point_graph(scan)
     sp = compute_superpoints(scan, reg=0.05, max_points=limit)  # points assigned by fit, not by voxel
     lv = rg.level(graph, sp)

@@ -1,5 +1,5 @@
 """`partslip bench region`: region-click quality and CPU on demo scans, the full point graph vs the
-voxel-sample graph that scans over pipeline.region.SAMPLE_ABOVE points use (issue 14).
+voxel-sample graph that scans over pipeline.region_graph.SAMPLE_ABOVE points use (issue 14).
 
 From nothing, app.annotator clicks each ground-truth instance AGILE3D's way through
 EditSession.region_click (the UI's code); reported per graph: clicks per instance, mean IoU after
@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    import pipeline.region as rg
+    import pipeline.region_graph as rg
     from app.annotator import annotate_regions
     from app.editing import EditSession, global_instances
     from pipeline.atomic import atomic_write_bytes
