@@ -9,13 +9,9 @@ instance held before its first click (a proposal) cost less, and where a detecto
 part probabilities their log-odds are added.
 
 Where the category has a store, the affinity is learned from it as well (pipeline.borders): the
-hand-made terms see the grooves of flush drawers and door edges, but 18% (StorageFurniture) and
-20% (Table) of the edges crossing a ground-truth instance border kept an affinity above 0.5 and
-joined the two sides, so at the finest level 34 of 86 StorageFurniture instances could not reach
-IoU 0.9 with any choice of atoms. A small classifier fit on the stored shapes' labeled edges gives
-P(same instance); the affinity is the hand one times it (multiplying beat replacing it and the
-minimum, leave-one-shape-out), and atoms split below LEARNED_CREASE instead of CREASE: crossing
-edges over 0.5 fell to 6% / 9%, unreachable instances to 22 of 86 / 70 of 148 (Table from 87).
+hand-made one times a small classifier's P(same instance), fit on the stored shapes' labeled
+edges, and atoms split below LEARNED_CREASE instead of CREASE; the hand-made terms alone let a
+fifth of the edges crossing a true instance border join the two sides.
 
 Which region? Without a detector nothing says how big a part is, so a size price `lam` per point
 is swept over a geometric grid: the cut of each `lam` is the best region of that price, and the
@@ -32,135 +28,19 @@ region over MAX_SHARE of the scan is never taken for a part (a flush drawer's fi
 of a cabinet, the one larger stable region on offer). Points other instances hold only as proposed
 cost PROPOSED of what confirmed ones cost, so a click can grow over a wrong proposal.
 
-Why further clicks are bounded (measured on replayed `partslip simulate` labelings, Oven and
-StorageFurniture): a Ctrl-click's re-solve at a finer level grew a door from 2,774 to 7,062 points
-(ONLY_REMOVES); a Ctrl-click on a never-clicked proposal, having no positive seed, took the whole
-instance (ANCHOR); a further click on a knob's missed half added the 4,000-point panel its coarse
-atom shares (ADD_LIMIT, tried at finer levels); clicks on either side of a flush border took each
-other's regions back and forth (VORONOI: `nearer`); and a superpoint straddling a flush door and
-its frame kept its side against 18 Ctrl-clicks, each taking 1-25 points (SPLIT_FREE).
-A click never takes points away either (ONLY_ADDS): the first click on a proposal (IoU 0.71)
-swept to a 848-point region and dropped its 7,068 right points. And where even the click's finest
-atom is over ADD_LIMIT (a thin table leg inside a superpoint of the floor or top), it adds only
-what lies within NEAR_CLICK times the click's distance to the instance (`near_click`), since a
-click goes to the middle of what it means: such clicks added 3,000-5,000 wrong points at a time.
-
 Below superpoint level: the superpoints on both sides of the chosen cut form a band; a point-level
 cut inside it (its outer points tied to their side, seeds tied to theirs) moves the border inside
 superpoints, so a superpoint the cut runs through is split along the weakest surface.
 
-Graph cut (PyMaxflow) or a random walker (scipy sparse solve) give the superpoint region. The cut
-is the default (METHOD), by measurement: one click at the deepest point of each ground-truth
-instance of the first 5 StorageFurniture shapes of ../shared/data/fused (from nothing, one level
-at reg 0.05): mean IoU 0.51 with the cut, 0.39 with the walker; median 11 vs 61 ms CPU a click.
-At the point level the walker is used (no pull towards short borders there).
+Graph cut (PyMaxflow) or a random walker (scipy sparse solve) give the superpoint region; the cut
+is the default (METHOD), by measurement. At the point level the walker is used (no pull towards
+short borders there).
 
-Why instances end at the 20-click cap (measured from nothing, /tmp/h12t/traj.py, Table shapes 1-6
-and StorageFurniture 1-8 in file order: 7.77 clicks per instance, 21.6% capped): the clicks
-oscillate. On capped instances 60% of the points a further click adds lie outside the instance (71%
-on the held-out shapes), and 23% of what a Ctrl-click removes is the instance's own; 18% of their
-clicks lower the IoU. A tabletop at IoU 0.81 misses only its rim (934 of 982 missed points face
-sideways), and a click in the middle of the front rim adds the flush drawer fronts and frame
-coplanar with it (2,074 of 2,427 points); a Ctrl-click on a drawer's wrongly held top strip takes
-the drawer's front over the convex 90-degree bend (607 of 731 points, IoU 0.79 -> 0.40). Only 13% of
-the wrong points a click adds are ones a Ctrl-click had removed. Tried on those shapes and not kept:
-bounding a further click to 2x its distance to the instance (8.21) or a Ctrl-click to 2x its
-distance to the outside (9.00), both only after an instance's 5th click (8.24: fewer IoU drops, many
-more tiny clicks); dropping a piece's parts thicker than 1.5x / 2.5x that distance (8.11 / 7.86: the
-frame strips between drawers are as thin as the rim); BEND 2.5 (8.39); GAP 4 (8.36); COLOR 16
-(7.85); CONCAVE 20 (7.98); RINGS 12 (7.77, the same: the walker's domain ends at the band atoms); a
-piece only where every level agrees (7.68; on the held-out shapes 7.60 -> 7.60, and in
-StorageFurniture store replays at 4+ stored 5.80 -> 6.05); stopping a click's piece halfway to what
-Ctrl-clicks removed (7.73). The borders are missing from the affinity (flush, coplanar parts), not
-from what a click does with it.
-
-The rim (h12x; from nothing on the same tuning set, `traj.py $TUNE NAME=VALUE`, 7.77 on main;
-store replays `MIN_STORED=4 ... rp.py /tmp/h12p/cap_C hand`, main: Refrigerator 168 clicks, 21
-instances; StorageFurniture 253, 39). Convex bends dearer to cut (a factor on BEND for convex
-bends only, concave creases kept at BEND x CONCAVE): 0.5 / 0.3 / 0.1 gave 7.78 / 7.69 / 7.88, and
-0.3 on the held-out set 7.60 -> 7.85; CONCAVE 5: 7.91. A rim rule (points facing sideways to a
-planar region, |cos| < 0.5, behind its surface, within 3 / 5 point spacings and connected to it):
-7.94 / 8.26, Refrigerator replays 168 -> 189; only points at least half a spacing behind: 7.75,
-replays 175. Why: on Table_23372 the tabletop's back edge face is unlabeled in the ground truth
-(156 of the 332 points the rule added at the first click), and at later clicks it extended the
-drawer fronts a region had already overshot into. What a Refrigerator door misses is not a
-convex rim either: after one click (replay state 10) 866 of its 3,969 points are missed, 72% of
-them facing front, a median 1.56 spacings in front of the panel: a raised frame round the panel,
-which meets it at a concave step and so is cut off as a border. LIP takes it (`lip`): the free
-points facing the region's way, 0.5 to LIP spacings in front of it and within LIP_REACH of it, in
-faces that end there (LIP_ENDS: a proud face going on past LIP_REACH is a frame or a neighbour);
-that door's IoU after one click goes 0.78 -> 0.94. Measured at LIP 3, main -> LIP:
-- tuning set from nothing 7.77 -> 7.77 (every shape's clicks the same: no raised frames there);
-  held-out set 7.60 -> 7.65 (StorageFurniture_46120 +5 clicks on one door, Table_33457 +3,
-  Oven_101924 +1; its four Refrigerators unchanged);
-- store replays, 4+ stored: Refrigerator 168 -> 138 (Refrigerator_11709's states 34 -> 14 and
-  33 -> 23), StorageFurniture 253 -> 252, Oven 154 -> 154;
-- with LIP_OUTSIDE (drop proud faces lying mostly within the region's outline, a handle plate):
-  held-out 7.62, replays Refrigerator 156, StorageFurniture 253 (per point instead of per face:
-  159 / 253); without LIP_ENDS: tuning 7.79, Refrigerator 148, StorageFurniture 253.
-- `partslip bench region --points 300000 --graphs sampled --shapes 3` (without LIP_ENDS): median 12.8 -> 13.4 ms CPU
-  a click (demo Table 54 -> 55 clicks).
-- the real judge, `partslip simulate --category Refrigerator --orders 2` (LIP 3, LIP_OUTSIDE off),
-  against main's orders 1-2 of the same shuffles: 4+ stored 6.46 -> 6.00 clicks per instance (168
-  -> 156 over 26), from nothing 7.46 -> 7.04 (358 -> 338 over 48); the gain is Refrigerator_11709
-  (with a store 34 / 33 -> 23 / 23, from nothing 32 -> 22), the loss Refrigerator_11846 (26 -> 32
-  in one order).
-Table replays (4+ stored) 672 -> 672. So LIP is on (3): it gains on framed doors (Refrigerator)
-and costs 8 clicks of about 1,240 from nothing on the held-out shapes; the acceptance run of the
-lead's final main measures it on all five categories (the closing note).
-
-Flush slits and the band (s8h12f; the same commands: from nothing `traj.py $TUNE`, main 7.77 clicks
-per instance, 21.6% capped; replays `MIN_STORED=4 ... rp.py /tmp/h12p/cap_C hand`, main
-Refrigerator 138, StorageFurniture 252, Oven 154, Table 672). Why capped instances stay capped:
-on Table_23372 a door and its frame are one plane (normals equal, no step along the normal, the
-same texture) and the slit between them is a third of a point spacing wide: 20% of the edges
-across a door's border kept an affinity over 0.5 (capacity 202 round a door, no cheaper than a cut
-through the door), so even the finest atoms straddle (best reachable IoU from the finest atoms
-0.73, 9 of 13 instances under 0.9; still 0.82 with levels down to reg 0.002), and a further click's
-atom flooded the frame and the next drawer (one click: 2,824 points, 342 of them the door's). The
-slit's walls are sampled, though: WALL (`walls`) cuts an edge that one of the wall points near its
-middle separates (its plane between the two ends, facing across both): crossing edges over 0.5
-fall to 4-8% round doors and drawers (capacity 202 -> 42), interior edges under 0.05 go 1.5% ->
-1.7%. BAND (`near_instance`): a further click adds only what lies within 2.5 times its distance to
-the instance; it is in the middle of what is missed, so a missed strip is about twice as thick as
-that, and what lies farther is a flush neighbour its atom runs on into (BAND 2.0 / 3.5: 7.32 /
-7.35 with the re-solve free to pass the band; keeping it out of the re-solve too: 7.37).
-Measured, main -> WALL -> WALL + BAND: tuning set 7.77 -> 7.57 -> 7.37 (capped 21.6% -> 16.5% ->
-13.4%); replays Refrigerator 138 -> 111 -> 112, StorageFurniture 252 -> 178 -> 180, Oven 154 ->
-142 -> 142, Table 672 -> 671 -> 641; held-out set (`traj.py $HELD`, judged once at the end) 7.65
--> 6.81 (capped 11.0%). `partslip bench region --points 300000 --shapes 3`, one loaded machine, both
-off -> on: sampled graph median 13.6 -> 15.8 ms CPU a click, graph+levels about 0.95 -> 1.7 s;
-full point graph 42.6 -> 51.0 ms (Chair 42.6 -> 77.9), graph+levels about 2.8 -> 5.7 s. Where no signal is left (Table_23372's and Table_25308's legs
-against the side panels, and the tabletop's flush sides: the border edges over 0.5 are coplanar,
-cos > 0.99, no offset along the normal, at the usual spacing, and Table_25308 is one flat colour,
-std 0), only the clicks place the border. Tried and not kept: a further click or Ctrl-click
-changing only its own piece, no re-solve (4 shapes 10.53 -> 11.61; Ctrl-clicks only: 11.25: the
-re-solve's point-level border is worth more than what it undoes); a Ctrl-click's re-solve taking
-out only points nearer to it than to the positive clicks (10.42 -> 11.28); an edge's affinity
-capped by the path through the point nearest its middle (door capacity 202 -> 141, interior
-median 0.59 -> 0.54: weaker than the walls); walls from all points' 8 nearest (about the same
-cuts, twice the CPU); edge triangle support (leaking edges cross with as many triangles as
-interior ones).
-
-Speed, with every result unchanged (s8h12l; per-click (ins, sem) hashes of `traj.py`-style runs
-from nothing, old main vs this code, equal on Table_23372, StorageFurniture_45261,
-Refrigerator_10797, Oven_101808, Bottle_3517 and the bench's Chair / Table / StorageFurniture at
-300k on both graphs; point_graph and every Level equal). `lip`'s nearest-region-point queries were
-most of a large click: a point facing one way keeps its nearest region point only where that one
-faces it, so points with no region point facing their way within reach are dropped first
-(`_facing_near`; a seat's underside, 16 spacings off, was half of them), and the rest are asked of
-a 64-leaf midpoint tree (`_nearest`; the default tree answers ties); its box test runs one axis at
-a time in float32 with exactly rounded bounds (`_in_box`). `near_instance` settles most points on a
-voxel sample of the instance (`_within`). `walls` queries only the edge midpoints whose grid cube
-touches a wall point's (`_maybe_within`). Measured CPU, old and new run side by side on the loaded
-machine (load average about 9 on 2 cores, so the absolute numbers are high), bench demo shapes at
-300k: summed click CPU over the labeling, full graph Chair 8.1 -> 4.2 s, Table 7.2 -> 4.8 s,
-StorageFurniture 0.43 -> 0.38 s; sampled Chair 0.50 -> 0.43 s, Table 1.66 -> 1.34 s; median click
-full Chair 76 -> 72 ms, Table 64 -> 47, StorageFurniture 19 -> 20; sampled 16.5 -> 14.5, 30.9 ->
-24.6, 12.4 -> 12.9; graph + levels full Chair 7.9 -> 7.1 s, Table 6.5 -> 5.1, StorageFurniture 4.9
--> 3.9. The heavy clicks are what fell (`lip` 2.6x, `near_instance` 5x less CPU over the Chair's
-clicks); what is left in a large click is `lip`'s queries of points that do lie near the region
-and `refine_points`' walker.
+The graph (point_graph, walls, level, compute_levels, RegionCache) and its constants are built in
+pipeline.region_graph; this module solves on it (region, negative_region, positive_region,
+refine_points) and holds the click rules app.editing applies (nearer, near_click, near_instance,
+lip, farthest_point). Each further-click rule answers a measured failure; those measurements,
+what was tried and not kept, and the speed work are in docs/region.md.
 """
 
 from __future__ import annotations

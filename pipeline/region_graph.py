@@ -3,7 +3,7 @@ boundary affinity per edge (convex bends, concave creases weighted more, colour,
 of flush slits, times a learned border model's P(same instance) where the category has one), its
 voxel-sample graph above SAMPLE_ABOVE points, and each superpoint partition aggregated onto it as
 a Level of atoms. Built once per scan (RegionCache); the measurements behind the constants are in
-pipeline.region's docstring."""
+docs/region.md."""
 
 from __future__ import annotations
 
