@@ -91,7 +91,7 @@ def instance_buckets(rows: list[dict]) -> list[dict]:
     """Per store-size bucket (as `by_store_size`): clicks per part instance (total clicks / total
     instances), mean NoC@80/85/90 over instances and mean IoU after one click; with the store's
     proposal and from nothing."""
-    from app.commands.simulate import by_store_size
+    from app.commands.simulate_report import by_store_size
 
     out = []
     for bucket in by_store_size(rows):
