@@ -9,13 +9,9 @@ instance held before its first click (a proposal) cost less, and where a detecto
 part probabilities their log-odds are added.
 
 Where the category has a store, the affinity is learned from it as well (pipeline.borders): the
-hand-made terms see the grooves of flush drawers and door edges, but 18% (StorageFurniture) and
-20% (Table) of the edges crossing a ground-truth instance border kept an affinity above 0.5 and
-joined the two sides, so at the finest level 34 of 86 StorageFurniture instances could not reach
-IoU 0.9 with any choice of atoms. A small classifier fit on the stored shapes' labeled edges gives
-P(same instance); the affinity is the hand one times it (multiplying beat replacing it and the
-minimum, leave-one-shape-out), and atoms split below LEARNED_CREASE instead of CREASE: crossing
-edges over 0.5 fell to 6% / 9%, unreachable instances to 22 of 86 / 70 of 148 (Table from 87).
+hand-made one times a small classifier's P(same instance), fit on the stored shapes' labeled
+edges, and atoms split below LEARNED_CREASE instead of CREASE; the hand-made terms alone let a
+fifth of the edges crossing a true instance border join the two sides.
 
 Which region? Without a detector nothing says how big a part is, so a size price `lam` per point
 is swept over a geometric grid: the cut of each `lam` is the best region of that price, and the
@@ -32,141 +28,22 @@ region over MAX_SHARE of the scan is never taken for a part (a flush drawer's fi
 of a cabinet, the one larger stable region on offer). Points other instances hold only as proposed
 cost PROPOSED of what confirmed ones cost, so a click can grow over a wrong proposal.
 
-Why further clicks are bounded (measured on replayed `partslip simulate` labelings, Oven and
-StorageFurniture): a Ctrl-click's re-solve at a finer level grew a door from 2,774 to 7,062 points
-(ONLY_REMOVES); a Ctrl-click on a never-clicked proposal, having no positive seed, took the whole
-instance (ANCHOR); a further click on a knob's missed half added the 4,000-point panel its coarse
-atom shares (ADD_LIMIT, tried at finer levels); clicks on either side of a flush border took each
-other's regions back and forth (VORONOI: `nearer`); and a superpoint straddling a flush door and
-its frame kept its side against 18 Ctrl-clicks, each taking 1-25 points (SPLIT_FREE).
-A click never takes points away either (ONLY_ADDS): the first click on a proposal (IoU 0.71)
-swept to a 848-point region and dropped its 7,068 right points. And where even the click's finest
-atom is over ADD_LIMIT (a thin table leg inside a superpoint of the floor or top), it adds only
-what lies within NEAR_CLICK times the click's distance to the instance (`near_click`), since a
-click goes to the middle of what it means: such clicks added 3,000-5,000 wrong points at a time.
-
 Below superpoint level: the superpoints on both sides of the chosen cut form a band; a point-level
 cut inside it (its outer points tied to their side, seeds tied to theirs) moves the border inside
 superpoints, so a superpoint the cut runs through is split along the weakest surface.
 
-Graph cut (PyMaxflow) or a random walker (scipy sparse solve) give the superpoint region. The cut
-is the default (METHOD), by measurement: one click at the deepest point of each ground-truth
-instance of the first 5 StorageFurniture shapes of ../shared/data/fused (from nothing, one level
-at reg 0.05): mean IoU 0.51 with the cut, 0.39 with the walker; median 11 vs 61 ms CPU a click.
-At the point level the walker is used (no pull towards short borders there).
+Graph cut (PyMaxflow) or a random walker (scipy sparse solve) give the superpoint region; the cut
+is the default (METHOD), by measurement. At the point level the walker is used (no pull towards
+short borders there).
 
-Why instances end at the 20-click cap (measured from nothing, /tmp/h12t/traj.py, Table shapes 1-6
-and StorageFurniture 1-8 in file order: 7.77 clicks per instance, 21.6% capped): the clicks
-oscillate. On capped instances 60% of the points a further click adds lie outside the instance (71%
-on the held-out shapes), and 23% of what a Ctrl-click removes is the instance's own; 18% of their
-clicks lower the IoU. A tabletop at IoU 0.81 misses only its rim (934 of 982 missed points face
-sideways), and a click in the middle of the front rim adds the flush drawer fronts and frame
-coplanar with it (2,074 of 2,427 points); a Ctrl-click on a drawer's wrongly held top strip takes
-the drawer's front over the convex 90-degree bend (607 of 731 points, IoU 0.79 -> 0.40). Only 13% of
-the wrong points a click adds are ones a Ctrl-click had removed. Tried on those shapes and not kept:
-bounding a further click to 2x its distance to the instance (8.21) or a Ctrl-click to 2x its
-distance to the outside (9.00), both only after an instance's 5th click (8.24: fewer IoU drops, many
-more tiny clicks); dropping a piece's parts thicker than 1.5x / 2.5x that distance (8.11 / 7.86: the
-frame strips between drawers are as thin as the rim); BEND 2.5 (8.39); GAP 4 (8.36); COLOR 16
-(7.85); CONCAVE 20 (7.98); RINGS 12 (7.77, the same: the walker's domain ends at the band atoms); a
-piece only where every level agrees (7.68; on the held-out shapes 7.60 -> 7.60, and in
-StorageFurniture store replays at 4+ stored 5.80 -> 6.05); stopping a click's piece halfway to what
-Ctrl-clicks removed (7.73). The borders are missing from the affinity (flush, coplanar parts), not
-from what a click does with it.
-
-The rim (h12x; from nothing on the same tuning set, `traj.py $TUNE NAME=VALUE`, 7.77 on main;
-store replays `MIN_STORED=4 ... rp.py /tmp/h12p/cap_C hand`, main: Refrigerator 168 clicks, 21
-instances; StorageFurniture 253, 39). Convex bends dearer to cut (a factor on BEND for convex
-bends only, concave creases kept at BEND x CONCAVE): 0.5 / 0.3 / 0.1 gave 7.78 / 7.69 / 7.88, and
-0.3 on the held-out set 7.60 -> 7.85; CONCAVE 5: 7.91. A rim rule (points facing sideways to a
-planar region, |cos| < 0.5, behind its surface, within 3 / 5 point spacings and connected to it):
-7.94 / 8.26, Refrigerator replays 168 -> 189; only points at least half a spacing behind: 7.75,
-replays 175. Why: on Table_23372 the tabletop's back edge face is unlabeled in the ground truth
-(156 of the 332 points the rule added at the first click), and at later clicks it extended the
-drawer fronts a region had already overshot into. What a Refrigerator door misses is not a
-convex rim either: after one click (replay state 10) 866 of its 3,969 points are missed, 72% of
-them facing front, a median 1.56 spacings in front of the panel: a raised frame round the panel,
-which meets it at a concave step and so is cut off as a border. LIP takes it (`lip`): the free
-points facing the region's way, 0.5 to LIP spacings in front of it and within LIP_REACH of it, in
-faces that end there (LIP_ENDS: a proud face going on past LIP_REACH is a frame or a neighbour);
-that door's IoU after one click goes 0.78 -> 0.94. Measured at LIP 3, main -> LIP:
-- tuning set from nothing 7.77 -> 7.77 (every shape's clicks the same: no raised frames there);
-  held-out set 7.60 -> 7.65 (StorageFurniture_46120 +5 clicks on one door, Table_33457 +3,
-  Oven_101924 +1; its four Refrigerators unchanged);
-- store replays, 4+ stored: Refrigerator 168 -> 138 (Refrigerator_11709's states 34 -> 14 and
-  33 -> 23), StorageFurniture 253 -> 252, Oven 154 -> 154;
-- with LIP_OUTSIDE (drop proud faces lying mostly within the region's outline, a handle plate):
-  held-out 7.62, replays Refrigerator 156, StorageFurniture 253 (per point instead of per face:
-  159 / 253); without LIP_ENDS: tuning 7.79, Refrigerator 148, StorageFurniture 253.
-- `partslip bench region --points 300000 --graphs sampled --shapes 3` (without LIP_ENDS): median 12.8 -> 13.4 ms CPU
-  a click (demo Table 54 -> 55 clicks).
-- the real judge, `partslip simulate --category Refrigerator --orders 2` (LIP 3, LIP_OUTSIDE off),
-  against main's orders 1-2 of the same shuffles: 4+ stored 6.46 -> 6.00 clicks per instance (168
-  -> 156 over 26), from nothing 7.46 -> 7.04 (358 -> 338 over 48); the gain is Refrigerator_11709
-  (with a store 34 / 33 -> 23 / 23, from nothing 32 -> 22), the loss Refrigerator_11846 (26 -> 32
-  in one order).
-Table replays (4+ stored) 672 -> 672. So LIP is on (3): it gains on framed doors (Refrigerator)
-and costs 8 clicks of about 1,240 from nothing on the held-out shapes; the acceptance run of the
-lead's final main measures it on all five categories (the closing note).
-
-Flush slits and the band (s8h12f; the same commands: from nothing `traj.py $TUNE`, main 7.77 clicks
-per instance, 21.6% capped; replays `MIN_STORED=4 ... rp.py /tmp/h12p/cap_C hand`, main
-Refrigerator 138, StorageFurniture 252, Oven 154, Table 672). Why capped instances stay capped:
-on Table_23372 a door and its frame are one plane (normals equal, no step along the normal, the
-same texture) and the slit between them is a third of a point spacing wide: 20% of the edges
-across a door's border kept an affinity over 0.5 (capacity 202 round a door, no cheaper than a cut
-through the door), so even the finest atoms straddle (best reachable IoU from the finest atoms
-0.73, 9 of 13 instances under 0.9; still 0.82 with levels down to reg 0.002), and a further click's
-atom flooded the frame and the next drawer (one click: 2,824 points, 342 of them the door's). The
-slit's walls are sampled, though: WALL (`walls`) cuts an edge that one of the wall points near its
-middle separates (its plane between the two ends, facing across both): crossing edges over 0.5
-fall to 4-8% round doors and drawers (capacity 202 -> 42), interior edges under 0.05 go 1.5% ->
-1.7%. BAND (`near_instance`): a further click adds only what lies within 2.5 times its distance to
-the instance; it is in the middle of what is missed, so a missed strip is about twice as thick as
-that, and what lies farther is a flush neighbour its atom runs on into (BAND 2.0 / 3.5: 7.32 /
-7.35 with the re-solve free to pass the band; keeping it out of the re-solve too: 7.37).
-Measured, main -> WALL -> WALL + BAND: tuning set 7.77 -> 7.57 -> 7.37 (capped 21.6% -> 16.5% ->
-13.4%); replays Refrigerator 138 -> 111 -> 112, StorageFurniture 252 -> 178 -> 180, Oven 154 ->
-142 -> 142, Table 672 -> 671 -> 641; held-out set (`traj.py $HELD`, judged once at the end) 7.65
--> 6.81 (capped 11.0%). `partslip bench region --points 300000 --shapes 3`, one loaded machine, both
-off -> on: sampled graph median 13.6 -> 15.8 ms CPU a click, graph+levels about 0.95 -> 1.7 s;
-full point graph 42.6 -> 51.0 ms (Chair 42.6 -> 77.9), graph+levels about 2.8 -> 5.7 s. Where no signal is left (Table_23372's and Table_25308's legs
-against the side panels, and the tabletop's flush sides: the border edges over 0.5 are coplanar,
-cos > 0.99, no offset along the normal, at the usual spacing, and Table_25308 is one flat colour,
-std 0), only the clicks place the border. Tried and not kept: a further click or Ctrl-click
-changing only its own piece, no re-solve (4 shapes 10.53 -> 11.61; Ctrl-clicks only: 11.25: the
-re-solve's point-level border is worth more than what it undoes); a Ctrl-click's re-solve taking
-out only points nearer to it than to the positive clicks (10.42 -> 11.28); an edge's affinity
-capped by the path through the point nearest its middle (door capacity 202 -> 141, interior
-median 0.59 -> 0.54: weaker than the walls); walls from all points' 8 nearest (about the same
-cuts, twice the CPU); edge triangle support (leaking edges cross with as many triangles as
-interior ones).
-
-Speed, with every result unchanged (s8h12l; per-click (ins, sem) hashes of `traj.py`-style runs
-from nothing, old main vs this code, equal on Table_23372, StorageFurniture_45261,
-Refrigerator_10797, Oven_101808, Bottle_3517 and the bench's Chair / Table / StorageFurniture at
-300k on both graphs; point_graph and every Level equal). `lip`'s nearest-region-point queries were
-most of a large click: a point facing one way keeps its nearest region point only where that one
-faces it, so points with no region point facing their way within reach are dropped first
-(`_facing_near`; a seat's underside, 16 spacings off, was half of them), and the rest are asked of
-a 64-leaf midpoint tree (`_nearest`; the default tree answers ties); its box test runs one axis at
-a time in float32 with exactly rounded bounds (`_in_box`). `near_instance` settles most points on a
-voxel sample of the instance (`_within`). `walls` queries only the edge midpoints whose grid cube
-touches a wall point's (`_maybe_within`). Measured CPU, old and new run side by side on the loaded
-machine (load average about 9 on 2 cores, so the absolute numbers are high), bench demo shapes at
-300k: summed click CPU over the labeling, full graph Chair 8.1 -> 4.2 s, Table 7.2 -> 4.8 s,
-StorageFurniture 0.43 -> 0.38 s; sampled Chair 0.50 -> 0.43 s, Table 1.66 -> 1.34 s; median click
-full Chair 76 -> 72 ms, Table 64 -> 47, StorageFurniture 19 -> 20; sampled 16.5 -> 14.5, 30.9 ->
-24.6, 12.4 -> 12.9; graph + levels full Chair 7.9 -> 7.1 s, Table 6.5 -> 5.1, StorageFurniture 4.9
--> 3.9. The heavy clicks are what fell (`lip` 2.6x, `near_instance` 5x less CPU over the Chair's
-clicks); what is left in a large click is `lip`'s queries of points that do lie near the region
-and `refine_points`' walker.
+The graph (point_graph, walls, level, compute_levels, RegionCache) and its constants are built in
+pipeline.region_graph; this module solves on it (region, negative_region, positive_region,
+refine_points) and holds the click rules app.editing applies (nearer, near_click, near_instance,
+lip, farthest_point). Each further-click rule answers a measured failure; those measurements,
+what was tried and not kept, and the speed work are in docs/region.md.
 """
 
 from __future__ import annotations
-
-import threading
-from dataclasses import dataclass
 
 import maxflow
 import numpy as np
@@ -175,16 +52,10 @@ from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import spsolve
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from pipeline.region_graph import Level, PointGraph, RegionCache, atoms, compute_levels, level, point_graph, walls  # noqa: F401 (callers import them from here)
 from pipeline.scan import Scan
-from pipeline.superpoints import CUT_POINTS, KNN_WORKERS, Superpoints, knn_edges, sample_of_points, voxel_sample
+from pipeline.superpoints import Superpoints
 
-CONCAVE = 10.0  # a concave crease (parts meet there) weighs this much more than a convex bend
-BEND = 1.0  # affinity falls as exp(-BEND * (1 - cos angle)) across a convex bend
-COLOR = 8.0  # ... and as exp(-COLOR * |rgb difference| / 255 / sqrt 3)
-GAP = 2.0  # ... and as exp(-GAP * (d / median d - 1)) beyond the typical point spacing
-WALL = 0.01  # ... and by this factor where the edge passes through a sampled surface: a slit's wall (walls; 1: off)
-WALL_RADIUS = 1.5  # ... a wall point lies within this many point spacings of the edge's middle
-WALL_ACROSS = 0.5  # ... and faces across the edge's surface: |cos| to both ends' normals below this
 OTHER = 4.0  # extra size price (in units of lam) of points held by another instance
 ADD = True  # a further positive click adds its seed's own region (positive_region) instead of a re-solve at lower prices
 MAX_SHARE = 0.75  # regions over this share of the scan's points are the object, not a part (a flush drawer's click took 91%)
@@ -207,231 +78,12 @@ ONLY_ADDS = True  # app.editing: a positive click's re-solve never takes points 
 SPLIT_FREE = True  # points of an atom holding seeds of both signs are not tied to the atom-level side
 CG_STEPS = 60  # conjugate-gradient steps of the point-level walker (warm-started at the atom cut)
 RINGS = 6  # point-level refinement reaches this many kNN hops from the atom-level border
-CREASE = 0.05  # point edges below this affinity split a superpoint into atoms
-BORDERS_IN = "both"  # a learned affinity sets the cut's capacities and the atoms ("both") or the atoms only ("atoms")
-LEARNED_CREASE = 0.15  # ... with a learned border affinity (hand x P(same)): leave-one-out on fused Table, best reachable IoU 0.77 at 0.05, 0.81 at 0.15, 0.80 at 0.3
 LIP = 3.0  # app.editing: a click's planar region takes the faces standing proud round it, facing its way, up to this many spacings in front (lip; 0: off)
 LIP_REACH = 6.0  # ... and this many spacings from it
 LIP_ENDS = True  # ... only faces that end within LIP_REACH (not a frame or a neighbour going on past it)
 LIP_OUTSIDE = False  # ... only outside the region's outline (its convex hull in its plane), not a handle plate on it
 LIP_PLANAR = 0.7  # ... where at least this share of the region faces along its main normal (|cos| > 0.9)
 BAND = 2.5  # app.editing: a further click adds only what lies within BAND times its distance to the instance (near_instance; 0: off)
-MIN_ATOM = 5  # smaller pieces of a superpoint are specks, not atoms
-# Scans of more points than this get their region graph and levels on the superpoints' own voxel
-# sample (pipeline.superpoints.voxel_sample): at 2M points the full point graph held ~1.8 GB and a
-# click cost ~200 ms. A click still acts on every point: each point follows the nearest sample of
-# its own superpoint, so borders along superpoints stay exact, the rest fall at the sample spacing.
-SAMPLE_ABOVE = CUT_POINTS
-NEAR_SAMPLES = 8  # a point whose voxel's sample lies in another superpoint looks this far for one of its own
-
-
-@dataclass(frozen=True, eq=False)
-class PointGraph:
-    """The scan's kNN graph with a boundary affinity in (0, 1] per edge (1 = same smooth surface)."""
-
-    edges: np.ndarray  # (E, 2) int64, u < v
-    affinity: np.ndarray  # (E,) float64
-    degree: np.ndarray  # (N,) float64, summed affinity of each point's edges
-    weights: sparse.csr_matrix  # (N, N) symmetric affinities: row slices keep a click's work local
-    sample: np.ndarray | None = None  # (M,) scan indices of the graph's nodes (None: every point is one)
-    node_of: np.ndarray | None = None  # (N,) the node standing for each scan point (its voxel's sample)
-    xyz: np.ndarray | None = None  # (N, 3) the scan's points (a sampled graph's), not copied
-    tree: cKDTree | None = None  # over the sample's points
-    crease: float = CREASE  # edges below this affinity split superpoints into atoms (LEARNED_CREASE: a learned affinity)
-    split: np.ndarray | None = None  # (E,) the affinity atoms split by, where it is not `affinity` (BORDERS_IN "atoms")
-    spacing: float = 0.0  # median kNN edge length (the sample's on a sampled graph)
-
-    @property
-    def n(self) -> int:
-        """Nodes of the graph (the scan's points, or its sample's)."""
-        return len(self.degree)
-
-
-@dataclass(frozen=True, eq=False)
-class Level:
-    """One granularity: superpoints split along the creases inside them ("atoms"), with the
-    summed point affinities between adjacent atoms."""
-
-    superpoints: Superpoints
-    labels: np.ndarray  # (N,) int64 atom per point: a superpoint, or a piece of one between creases
-    pairs: np.ndarray  # (P, 2) int64 adjacent atoms
-    capacity: np.ndarray  # (P,) float64 summed affinity of the point edges between them
-    size: np.ndarray  # (S,) float64 points
-    volume: np.ndarray  # (S,) float64 summed point degree
-    cut_edges: np.ndarray  # (B, 2) int64 point edges between two atoms: where a border can start
-    node: np.ndarray | None = None  # (N,) on a sampled graph: each point's nearest node of its own superpoint
-
-    @property
-    def count(self) -> int:
-        return len(self.size)
-
-
-def point_graph(scan: Scan, k: int = 10, max_points: int | None = None, borders: str | None = None) -> PointGraph:
-    """kNN edges and their affinities; computed once per scan. Above `max_points` points
-    (default SAMPLE_ABOVE), the graph of the scan's voxel sample, with the node of every point.
-    `borders`: a border model learned from the category's stored shapes (pipeline.borders); the
-    affinity is then the hand-made one times its P(same instance) (`borders.combine`)."""
-    max_points = SAMPLE_ABOVE if max_points is None else max_points
-    if scan.n > max_points:
-        grid = voxel_sample(scan.xyz, max_points)
-        sub = scan.subset(grid.idx)
-        g = point_graph(sub, k, max_points=grid.idx.size, borders=borders)
-        return PointGraph(
-            g.edges, g.affinity, g.degree, g.weights, grid.idx, sample_of_points(grid, scan.xyz), scan.xyz, cKDTree(sub.xyz), g.crease, g.split, g.spacing,
-        )
-    edges = knn_edges(scan.xyz, k)
-    u, v = edges[:, 0], edges[:, 1]
-    x, n = scan.xyz.astype(np.float64), scan.normal.astype(np.float64)
-    delta = x[v] - x[u]
-    d = np.linalg.norm(delta, axis=1)
-    cos = np.clip(np.einsum("ij,ij->i", n[u], n[v]), -1.0, 1.0)
-    # concave: one point lies above the other's tangent plane (outward normals); robust at corners,
-    # where the kNN edge runs diagonally and the normals' convergence test says convex
-    concave = np.maximum(np.einsum("ij,ij->i", delta, n[u]), -np.einsum("ij,ij->i", delta, n[v])) > 0
-    bend = BEND * (1.0 - cos) * np.where(concave, CONCAVE, 1.0)
-    color = COLOR * np.linalg.norm(scan.rgb[u].astype(np.float64) - scan.rgb[v], axis=1) / (255.0 * np.sqrt(3.0))
-    gap = GAP * np.maximum(d / max(float(np.median(d)), 1e-12) - 1.0, 0.0)
-    affinity = np.exp(-(bend + color + gap))
-    spacing = float(np.median(d)) if len(d) else 0.0
-    if WALL < 1.0 and len(d):
-        affinity = np.where(walls(x, n, edges, spacing), affinity * WALL, affinity)
-    crease, split = CREASE, None
-    if borders:
-        from pipeline import borders as learned
-
-        combined = learned.combine(affinity, learned.same_probability(borders, scan, edges))
-        crease = LEARNED_CREASE
-        if BORDERS_IN == "atoms":
-            split = combined
-        else:
-            affinity = combined
-    degree = np.bincount(u, affinity, scan.n) + np.bincount(v, affinity, scan.n)
-    n_ = scan.n
-    weights = sparse.coo_matrix((np.r_[affinity, affinity], (np.r_[u, v], np.r_[v, u])), shape=(n_, n_)).tocsr()
-    return PointGraph(edges, affinity, degree, weights, crease=crease, split=split, spacing=spacing)
-
-
-def walls(x: np.ndarray, n: np.ndarray, edges: np.ndarray, spacing: float, k: int = 8) -> np.ndarray:
-    """(E,) bool: kNN edges that pass through a sampled surface. A flush door and its frame are
-    coplanar (the same normal, no step, the same colour), so the edges jumping the slit between them
-    keep a high affinity; the slit's walls are sampled, though, facing across. An edge is cut where
-    one of the `k` wall points nearest its middle (points with a neighbour facing across theirs),
-    within WALL_RADIUS spacings, faces across both its ends' normals (|cos| < WALL_ACROSS) and has
-    them on either side of its plane. A convex corner's side face has both ends of a front edge on
-    one side, so it cuts nothing; a wall's plane reaches a little past where the wall ends (a
-    concave corner), and cuts a few edges round it."""
-    u, v = edges[:, 0], edges[:, 1]
-    cut = np.zeros(len(u), bool)
-    wall = np.unique(edges[np.abs(np.einsum("ij,ij->i", n[u], n[v])) < WALL_ACROSS])
-    if not len(wall):
-        return cut
-    mid = (x[u] + x[v]) / 2
-    ask = np.flatnonzero(_maybe_within(x[wall], mid, WALL_RADIUS * spacing))  # the rest have no wall point near
-    if not len(ask):
-        return cut
-    dist, near = cKDTree(x[wall]).query(mid[ask], k=min(k, len(wall)), distance_upper_bound=WALL_RADIUS * spacing, workers=KNN_WORKERS)
-    dist, near = dist.reshape(len(ask), -1), near.reshape(len(ask), -1)
-    hit = np.zeros(len(ask), bool)
-    au, av = u[ask], v[ask]
-    xu, xv, nu, nv = x[au], x[av], n[au], n[av]  # gathered once, not per neighbour rank
-    for j in range(near.shape[1]):
-        a = np.flatnonzero(np.isfinite(dist[:, j]) & ~hit)
-        w = wall[near[a, j]]
-        keep = (w != au[a]) & (w != av[a])
-        a, w = a[keep], w[keep]
-        if not len(a):
-            continue
-        nw, xw = n[w], x[w]
-        side_u = np.einsum("ij,ij->i", xu[a] - xw, nw)
-        side_v = np.einsum("ij,ij->i", xv[a] - xw, nw)
-        across = (np.abs(np.einsum("ij,ij->i", nw, nu[a])) < WALL_ACROSS) & (np.abs(np.einsum("ij,ij->i", nw, nv[a])) < WALL_ACROSS)
-        apart = (side_u * side_v < 0) & (np.minimum(np.abs(side_u), np.abs(side_v)) > 0.05 * spacing)
-        hit[a[across & apart]] = True
-    cut[ask[hit]] = True
-    return cut
-
-
-def _maybe_within(points: np.ndarray, query: np.ndarray, radius: float, fine: int = 1, max_cells: int = 1 << 25) -> np.ndarray:
-    """(Q,) bool, True for every `query` point with a `points` point within `radius` (and some
-    without): those whose cube of side `radius` / `fine` lies within `fine` cubes of an occupied
-    one along each axis (a point within `radius` does). Exact as a filter. All True where the
-    grid would be over `max_cells` cubes."""
-    side = radius / fine * (1 + 1e-6)
-    if not len(points) or not side > 0:
-        return np.ones(len(query), bool)
-    origin = points.min(axis=0) - fine * side
-    cp = np.floor((points - origin) / side).astype(np.int64)  # >= fine: the grid has room for the neighbours
-    dims = cp.max(axis=0) + fine + 1
-    if float(np.prod(dims.astype(np.float64))) > max_cells:
-        return np.ones(len(query), bool)
-    flat = lambda c: (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]  # noqa: E731
-    occupied = np.unique(flat(cp))
-    grid = np.zeros(int(np.prod(dims)), bool)
-    reach = range(-fine, fine + 1)
-    for dx in reach:
-        for dy in reach:
-            for dz in reach:
-                grid[occupied + (dx * dims[1] + dy) * dims[2] + dz] = True
-    at = np.zeros(len(query), np.int64)
-    inside = np.ones(len(query), bool)
-    for axis in range(3):  # one axis at a time: a large scan's edge midpoints are tens of MB a copy
-        c = np.floor((query[:, axis] - origin[axis]) / side)
-        inside &= (c >= 0) & (c < dims[axis])
-        at = at * dims[axis] + np.clip(c, 0, dims[axis] - 1).astype(np.int64)
-    return grid[at] & inside
-
-
-def atoms(graph: PointGraph, labels: np.ndarray, min_size: int = MIN_ATOM) -> np.ndarray:
-    """(N,) pieces of each superpoint between its inner creases: the connected components of its
-    points over edges with affinity >= the graph's crease (CREASE, or LEARNED_CREASE); pieces
-    under `min_size` points rejoin their superpoint's largest piece. So a cut can run through a
-    superpoint that straddles a crease."""
-    e = graph.edges
-    split = graph.affinity if graph.split is None else graph.split
-    keep = (labels[e[:, 0]] == labels[e[:, 1]]) & (split >= graph.crease)
-    n = graph.n
-    adj = sparse.coo_matrix((np.ones(int(keep.sum())), (e[keep, 0], e[keep, 1])), shape=(n, n))
-    comp = connected_components(adj, directed=False)[1].astype(np.int64)
-    size = np.bincount(comp)
-    # per superpoint, its largest piece takes the specks
-    order = np.lexsort((-size[comp], labels))
-    first = np.r_[True, labels[order][1:] != labels[order][:-1]]
-    biggest = np.zeros(int(labels.max()) + 1, np.int64)
-    biggest[labels[order][first]] = comp[order][first]
-    comp = np.where(size[comp] < min_size, biggest[labels], comp)
-    return np.unique(comp, return_inverse=True)[1].ravel().astype(np.int64)
-
-
-def level(graph: PointGraph, superpoints: Superpoints) -> Level:
-    """Aggregate the point graph onto one superpoint partition, split along inner creases."""
-    full = superpoints.labels
-    labels = atoms(graph, (full if graph.sample is None else full[graph.sample]).astype(np.int64))
-    s = int(labels.max()) + 1 if labels.size else 0
-    a, b = labels[graph.edges[:, 0]], labels[graph.edges[:, 1]]
-    cross = a != b
-    key = np.minimum(a[cross], b[cross]) * s + np.maximum(a[cross], b[cross])
-    keys, inverse = np.unique(key, return_inverse=True)
-    capacity = np.bincount(inverse.ravel(), graph.affinity[cross], len(keys))
-    pairs = np.stack([keys // s, keys % s], axis=1)
-    size = np.bincount(labels, minlength=s).astype(np.float64)
-    volume = np.bincount(labels, graph.degree, s)
-    node = None if graph.sample is None else _own_nodes(graph, full)
-    return Level(superpoints, labels, pairs, capacity, size, volume, graph.edges[cross], node)
-
-
-def _own_nodes(graph: PointGraph, labels: np.ndarray) -> np.ndarray:
-    """(N,) each point's node: its voxel's sample, or where that lies in another superpoint the
-    nearest of its NEAR_SAMPLES nearest samples that shares its own (its voxel's when none does)."""
-    node = graph.node_of.copy()
-    at = labels[graph.sample]
-    other = np.flatnonzero(at[node] != labels)
-    if len(other):
-        _, near = graph.tree.query(graph.xyz[other], k=min(NEAR_SAMPLES, graph.n), workers=KNN_WORKERS)
-        near = near.reshape(len(other), -1)
-        own = at[near] == labels[other][:, None]
-        found = own.any(axis=1)
-        node[other[found]] = near[found, own[found].argmax(axis=1)]
-    return node
 
 
 def region(
@@ -999,56 +651,6 @@ def part_logodds(probabilities: np.ndarray, part: int, eps: float = 1e-3) -> np.
     p = np.clip(probabilities[:, part].astype(np.float64), eps, 1 - eps)
     return np.log(p / (1 - p))
 
-
-LEVEL_REGS = (0.2, 0.05, 0.015)  # granularities computed per scan for region clicks, coarse to fine
-
-
-def compute_levels(scan: Scan, regs: tuple[float, ...] = LEVEL_REGS, known: dict | None = None, cut=None) -> list[Superpoints]:
-    """Superpoints at a few granularities, coarse to fine: once per scan, in the background.
-    `known` {reg: Superpoints} are reused (the scene's own cut); `cut(scan, reg)` makes the others
-    (default compute_superpoints; the app's sessions cut large scans apart: pipeline.apart)."""
-    from pipeline.superpoints import compute_superpoints
-
-    known = known or {}
-    cut = cut or (lambda s, r: compute_superpoints(s, reg=r))
-    return [known[r] if r in known else cut(scan, r) for r in sorted(regs, reverse=True)]
-
-
-class RegionCache:
-    """A scan's point graph and the Level of each superpoint partition, built on first use."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()  # the background warm-up and a click may meet
-        self._scan: Scan | None = None
-        self._graph: PointGraph | None = None
-        self._levels: dict[int, tuple[Superpoints, Level]] = {}
-        self._borders: str | None = None  # the category's learned border model (pipeline.borders)
-        self._built_with: str | None = None
-
-    def set_borders(self, model: str | None, warm: tuple[Scan, list[Superpoints]] | None = None) -> None:
-        """Use a learned border model (None: the hand-made affinity); the graph is rebuilt on next
-        use, or now in a background thread for `warm` (scan, partitions)."""
-        with self._lock:
-            self._borders = model or None
-        if warm is not None:
-            threading.Thread(target=self.get, args=warm, name="region borders", daemon=True).start()
-
-    def get(self, scan: Scan, partitions: list[Superpoints]) -> tuple[PointGraph, list[Level]]:
-        with self._lock:
-            return self._get(scan, partitions)
-
-    def _get(self, scan: Scan, partitions: list[Superpoints]) -> tuple[PointGraph, list[Level]]:
-        if self._scan is not scan or self._built_with != self._borders:
-            self._scan, self._graph, self._levels = scan, point_graph(scan, borders=self._borders), {}
-            self._built_with = self._borders
-        out = []
-        for sp in partitions:
-            hit = self._levels.get(id(sp))
-            if hit is None or hit[0] is not sp:
-                hit = (sp, level(self._graph, sp))
-                self._levels[id(sp)] = hit
-            out.append(hit[1])
-        return self._graph, out
 
 
 def prototype_probabilities(prompt, scan: Scan, superpoints: Superpoints, parts) -> np.ndarray:
