@@ -4,23 +4,16 @@ Plain Python over numpy, no viser: the UI, the tests and the simulated annotator
 code. Every command takes the session lock (viser runs callbacks in a thread pool, and two tabs
 on one scan share one session), records a reversible change and schedules an autosave.
 
-A detector's part probabilities (8+ stored shapes: pipeline.confidence) enter a region click as
-log-odds that lower each point's size price by region.PROB times them; over 1 / PROB (3.3, p >
-0.966) a point's price is negative, so the cut takes it at any price wherever the graph joins it.
-The detector sees a part, not its instances: an oven click on one knob took the other knobs (the
-knob probability is high on all of them), IoU after one click 0.99 -> 0.14. LOGODDS_MAX caps them
-at 2.0. Measured (s9h12p) on start states captured from `partslip simulate` on main with 8+ stored
-(learned borders and probabilities as simulate gives them; `/tmp/s9h12p/diag.py`), total clicks:
-Oven 4 labelings, 26 instances (tuned on): 99 -> 74 (no probabilities 82, cap 1.0: 78, clip at
-+-3.33: 80, only the negative side clipped at -2: 104); held out, StorageFurniture 4 labelings,
-12 instances: 37 -> 38 (its doors keep the pull: one click each); Bottle 4: 2 -> 2. Below 8
-stored, or from nothing, nothing changes (no probabilities).
-Tried for proposals and not kept (store replays `rp.py /tmp/h12p/cap_C hand`, 4-7 stored, Oven /
-Bottle / Refrigerator / StorageFurniture, main 142 / 46 / 112 / 180): the first click on a
-never-clicked proposal bounded like a further click (near_instance): 142 / 46 / 111 / 181; a
-Ctrl-click on one taking out only its own region, no re-solve from ANCHOR: with the former 145 /
-55 / 106 / 194; the annotator starting fresh below IoU 0.7 instead of 0.5: 145 / 48 / 107 / 186;
-its first click on a proposal on the proposal's own right part (accept it): 147 / 49 / 115 / 200.
+A detector's part probabilities (8+ stored) lower a region click's size price by region.PROB
+times their log-odds; over 1 / PROB a point was free at any price, and since the detector sees a
+part, not its instances, one oven knob's click took the other knobs (IoU@1 0.99 -> 0.14), so
+LOGODDS_MAX caps them at 2.0. s9h12p, start states captured from `partslip simulate` with 8+
+stored, total clicks: Oven (tuned) 99 -> 74 (none: 82; cap 1.0: 78; +-3.33: 80); held out,
+StorageFurniture 37 -> 38, Bottle 2 -> 2. Not kept (store replays, 4-7 stored, Oven / Bottle /
+Refrigerator / StorageFurniture, main 142 / 46 / 112 / 180): a first click on a proposal bounded
+by near_instance 142 / 46 / 111 / 181; plus its Ctrl-click without the ANCHOR re-solve 145 / 55 /
+106 / 194; the annotator starting fresh under IoU 0.7: 145 / 48 / 107 / 186, or first clicking
+the proposal's own right part (accepting it): 147 / 49 / 115 / 200.
 """
 
 from __future__ import annotations
