@@ -38,7 +38,7 @@ from pipeline.features import Moments, features, hull_points, moments
 from pipeline.instances import LEAST, contact, edge_features, edge_samples, group, instance_targets, smallest_instances, typical_sizes
 from pipeline.segmentation import Segmentation
 from pipeline.transfer import shape_references
-from pipeline.superpoints import Superpoints, compute_superpoints, majority, normals_estimated
+from pipeline.superpoints import Superpoints, compute_superpoints, is_sparse, majority, normals_estimated
 
 if TYPE_CHECKING:
     from pipeline.scan import Scan
@@ -212,7 +212,9 @@ def variant_superpoints(shape: Scan) -> list[tuple[Scan, Superpoints]]:
 def cached_samples(shape: Scan, parts: Sequence[str], augment: bool = True) -> tuple[np.ndarray, ...]:
     """`shape_samples` over the shape's superpoints, remembered by content: every push re-tunes
     on the whole store, and recomputing every stored shape's superpoints made each tuning job
-    grow by ~4 s per stored shape."""
+    grow by ~4 s per stored shape. Items 7-9 are the sparse model's rows (features, class,
+    weight: `PrototypeDetector.sparse`): every row of the 10k-point variant, or the shape's own
+    when it is itself under superpoints.DENSE_POINTS points (none without either)."""
     digest = hashlib.sha1(repr((tuple(parts), augment)).encode())
     mask = getattr(shape, "confirmed", None)
     for a in (shape.xyz, shape.normal, shape.rgb, shape.sem, shape.ins, mask):
@@ -223,11 +225,15 @@ def cached_samples(shape: Scan, parts: Sequence[str], augment: bool = True) -> t
         return _SAMPLES[key]
     hull = hull_points(shape)  # once: the variant without normals has the same points, so the same hull
     value = shape_samples(shape, shape_superpoints(shape), parts, hull)
+    sparse = value[:3] if is_sparse(shape.n) else tuple(a[:0] for a in value[:3])
     if augment:
         rows = [shape_samples(v, sp, parts, hull if v.xyz is shape.xyz else None)[:3] for v, sp in variant_superpoints(shape)]
+        if len(rows) > 1 and not is_sparse(shape.n):
+            sparse = rows[1]  # the 10k variant, every row
         vx, vy, vw = (np.concatenate(a) for a in zip(*rows))
         keep = np.sort(np.random.default_rng(0).permutation(len(vy))[: int(VARIANT_SHARE * len(value[1]))])
-        value = (np.concatenate([value[0], vx[keep]]), np.concatenate([value[1], vy[keep]]), np.concatenate([value[2], vw[keep]]), *value[3:])
+        value = (np.concatenate([value[0], vx[keep]]), np.concatenate([value[1], vy[keep]]), np.concatenate([value[2], vw[keep]]), *value[3:7])
+    value = (*value[:7], *sparse)
     _SAMPLES[key] = value
     while len(_SAMPLES) > CACHE_SHAPES:
         _SAMPLES.popitem(last=False)
@@ -399,6 +405,39 @@ def probabilities(prompt: Prompt, scan: Scan, sp: Superpoints, m: Moments, rot: 
     return smooth(blend(prompt.tensors, probs, scan.xyz @ rot.T, m.hull @ rot.T, sp), m, SMOOTH), x
 
 
+SPARSE_PREFIX = "sparse_"  # the sparse model's tensors in the prompt (and its LightGBM text in the meta)
+# The sparse model's share of a sparse scan's probabilities (`PrototypeDetector.sparse`; the
+# first model's members keep the rest). Issue 11, 10k-point copies of the dev split's test shapes,
+# K=8 (`python -m tests.robustness --kinds 10k`, mIoU; without it 54.4 / 54.2 / 54.2 over seeds
+# 0 1 2): the sparse model alone 53.9 on seed 0 (Bottle 80.6 -> 77.4, StorageFurniture 47.9 ->
+# 50.4); fitted on the sparse rows and the first model's rows together, alone, 53.6; averaged
+# (0.5) 55.1 on seed 0; with two more 10k subsamples of each stored shape cut for its rows 55.2
+# alone, 55.4 / 55.2 / 54.4 averaged (mean 55.0, +0.7: the loss against canonical 58.5 -4.3 ->
+# -3.5); four more 54.0 alone, 54.7 averaged; its MLP alone (no kNN, no LightGBM) averaged 53.1.
+# Cost (`partslip bench detect`, 16 StorageFurniture shapes, loaded machine, CPU): cold tune from
+# the store 8.2 s -> 12.9 s, warm 5.9 s -> 9.8 s (its MLP, kNN and LightGBM fits). Off by default:
+# the gain is within the one-seed noise and the cost takes the tune over its 10 s target. The
+# superpoint oracle is not what is lost at 10k (Bottle lid 99.6 -> 99.3, StorageFurniture 84.3 ->
+# 82.2 official mIoU, seed 0), the labeling is: 87.8 -> 80.9 and 53.5 -> 47.7.
+SPARSE_SHARE = 0.5
+
+
+def for_scan(prompt: Prompt, scan: Scan) -> Prompt:
+    """The prompt whose sparse model also labels this scan: for a scan under
+    superpoints.DENSE_POINTS points (cut with a smaller merge size and fewer neighbours, so
+    finer) the prompt with its sparse members in place of its own when it has them
+    (`PrototypeDetector.sparse`), else the prompt itself (so a dense scan never sees them).
+    Only the members (MLP, kNN, LightGBM) change: orientation, label transfer and priors stay."""
+    if not is_sparse(scan.n) or f"{SPARSE_PREFIX}w0" not in prompt.tensors:
+        return prompt
+    n = len(SPARSE_PREFIX)
+    tensors = {**prompt.tensors, **{k[n:]: v for k, v in prompt.tensors.items() if k.startswith(SPARSE_PREFIX)}}
+    meta = {k: v for k, v in prompt.meta.items() if k != "gbm"}
+    if prompt.meta.get(f"{SPARSE_PREFIX}gbm"):
+        meta["gbm"] = prompt.meta[f"{SPARSE_PREFIX}gbm"]
+    return Prompt(tensors=tensors, meta=meta)
+
+
 def second_cut(scan: Scan) -> Superpoints:
     """The scan cut with its normals at full weight (as the training variant without normals)."""
     digest = hashlib.sha1(np.ascontiguousarray(scan.xyz).tobytes() + np.ascontiguousarray(scan.normal).tobytes() + np.ascontiguousarray(scan.rgb).tobytes()).hexdigest()
@@ -441,6 +480,18 @@ def predict(prompt: Prompt, scan: Scan, sp: Superpoints, parts: Sequence[str]) -
     known = list(prompt.meta.get("parts", []))
     m = moments(scan, sp)
     rot, _ = orient(prompt.tensors, m)
+    probs, x = scan_probabilities(prompt, scan, sp, m, rot)
+    sparse = for_scan(prompt, scan)
+    if sparse is not prompt:
+        probs = (1 - SPARSE_SHARE) * probs + SPARSE_SHARE * scan_probabilities(sparse, scan, sp, m, rot)[0]
+    cols = [known.index(p) + 1 if p in known else -1 for p in parts]
+    asked = np.stack([probs[:, c] if c >= 0 else np.zeros(sp.count) for c in cols], axis=1)
+    full = np.hstack([1.0 - asked.sum(axis=1, keepdims=True), asked])
+    return full.argmax(axis=1) - 1, full.max(axis=1), x
+
+
+def scan_probabilities(prompt: Prompt, scan: Scan, sp: Superpoints, m: Moments, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`probabilities` on the scan's cut, or on its `second_cut` when its normals were estimated."""
     estimated = SECOND_CUT_SHARE > 0 and normals_estimated(scan)
     if estimated and SECOND_CUT_SHARE >= 1.0:  # the own cut's labels would weigh nothing
         x, probs = features(m, rot), per_superpoint(second_cut_probabilities(prompt, scan, m, rot), sp)
@@ -448,10 +499,7 @@ def predict(prompt: Prompt, scan: Scan, sp: Superpoints, parts: Sequence[str]) -
         probs, x = probabilities(prompt, scan, sp, m, rot)
         if estimated:
             probs = (1 - SECOND_CUT_SHARE) * probs + SECOND_CUT_SHARE * per_superpoint(second_cut_probabilities(prompt, scan, m, rot), sp)
-    cols = [known.index(p) + 1 if p in known else -1 for p in parts]
-    asked = np.stack([probs[:, c] if c >= 0 else np.zeros(sp.count) for c in cols], axis=1)
-    full = np.hstack([1.0 - asked.sum(axis=1, keepdims=True), asked])
-    return full.argmax(axis=1) - 1, full.max(axis=1), x
+    return probs, x
 
 
 def split_instances(prompt: Prompt, sp: Superpoints, pred: np.ndarray, x: np.ndarray, parts: Sequence[str], scan: Scan | None = None) -> np.ndarray:
@@ -515,6 +563,11 @@ class PrototypeDetector:
     # 1: the MLP's fit computes its activations and gradients in float32 (parameters and Adam's
     # moments stay float64); 0: all float64, as before (bit for bit). See `_fit`.
     fit32: int = 1
+    # 1: beside the model for dense scans, fit a second one (MLP, kNN, LightGBM) on the stored
+    # shapes as 10k-point scans are cut (`cached_samples`), which labels scans under
+    # superpoints.DENSE_POINTS points together with the first (`for_scan`, SPARSE_SHARE). Off: see
+    # SPARSE_SHARE for what it measured and cost.
+    sparse: int = 0
 
     def tune(self, shapes: Sequence[Scan], parts: Sequence[str], progress: Progress | None = None) -> Prompt:
         """Fit the superpoint classifier on labeled shapes (class 0 = other, class j + 1 = parts[j])."""
@@ -551,6 +604,9 @@ class PrototypeDetector:
         tensors["orient_x"] = ((x[rows][:, ORIENT_COLUMNS] - tensors["mean"][ORIENT_COLUMNS]) / tensors["std"][ORIENT_COLUMNS]).astype(np.float32)
         tensors["axes"] = np.stack([a[3] for a in samples[:4]]).astype(np.float32)
         tensors["facing"] = np.concatenate([a[6] for a in samples]).astype(np.float32)
+        sparse = self._sparse_model(samples, len(parts) + 1, labeled) if self.sparse else None
+        if sparse is not None:
+            tensors.update({f"{SPARSE_PREFIX}{k}": v for k, v in sparse[0].items()})
         if progress:
             progress(1.0, "done")
         meta = {
@@ -566,10 +622,24 @@ class PrototypeDetector:
         }
         if gbm:
             meta["gbm"] = gbm
+        if sparse is not None and sparse[1]:
+            meta[f"{SPARSE_PREFIX}gbm"] = sparse[1]
         from pipeline import borders
 
         meta.update(borders.prompt_meta(labeled, self.seed))  # pipeline.borders: instance borders learned from the store
         return Prompt(tensors=tensors, meta=meta)
+
+    def _sparse_model(self, samples: Sequence[tuple[np.ndarray, ...]], classes: int, labeled: Sequence[Scan]) -> tuple[dict[str, np.ndarray], str | None] | None:
+        """The sparse model's tensors (MLP and kNN) and LightGBM text, fitted on the stored
+        shapes' sparse rows (`cached_samples`), when the store holds a dense shape to cut them
+        from (a store of sparse shapes alone trains its one model on sparse cuts already)."""
+        x, y, w = (np.concatenate(a) for a in list(zip(*samples))[7:10])
+        if not len(y) or all(is_sparse(s.n) for s in labeled) or np.unique(y).size < 2:
+            return None
+        with _one_blas_thread():
+            tensors, _ = self._fit(x, y, w, classes)
+        tensors.update(fit_knn((x - tensors["mean"]) / tensors["std"], y, w, self.seed))
+        return tensors, fit_gbm(x, y, w, classes, self.seed)
 
     def _fit(
         self, x: np.ndarray, y: np.ndarray, w: np.ndarray, classes: int, progress: Progress | None = None
@@ -756,7 +826,7 @@ def from_spec(argument: str, allow_download: bool) -> PrototypeDetector:
     options: dict[str, int] = {}
     for item in filter(None, (a.strip() for a in argument.split(","))):
         key, _, value = item.partition("=")
-        if key not in ("hidden", "epochs", "seed", "edges", "augment", "fit32") or not value.isdigit():
-            raise DetectorError(f"prototype:{argument}: unknown option {item!r}; use hidden=N, epochs=N, seed=N, edges=0|1, augment=0|1 or fit32=0|1")
+        if key not in ("hidden", "epochs", "seed", "edges", "augment", "fit32", "sparse") or not value.isdigit():
+            raise DetectorError(f"prototype:{argument}: unknown option {item!r}; use hidden=N, epochs=N, seed=N, edges=0|1, augment=0|1, fit32=0|1 or sparse=0|1")
         options[key] = int(value)
     return PrototypeDetector(**options)
