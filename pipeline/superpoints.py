@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import weakref
 from dataclasses import dataclass
 from typing import Callable
 
@@ -146,7 +147,7 @@ def normals_estimated(scan: Scan) -> bool:
     n = scan.n
     if n < 32 or n > KNN_NORMALS_MAX:
         return False
-    key = hashlib.sha1(np.ascontiguousarray(scan.xyz).tobytes() + np.ascontiguousarray(scan.normal).tobytes()).hexdigest()
+    key = scan_digest(scan)
     known = _ESTIMATED.get(key)  # the scene's cut asked first; each Propose asks again (the kNN costs ~30 ms at 50k points)
     if known is not None:
         return known
@@ -160,7 +161,23 @@ def normals_estimated(scan: Scan) -> bool:
     return answer
 
 
-_ESTIMATED: dict[str, bool] = {}  # normals_estimated's answers by the scan's points and normals
+_ESTIMATED: dict[str, bool] = {}  # normals_estimated's answers by the scan's points, normals and colors
+
+
+def scan_digest(scan: Scan) -> str:
+    """SHA-1 of the scan's points, normals and colors (what its cut depends on), remembered per
+    scan object (scans are frozen): `normals_estimated` and the prototype's `second_cut` key
+    their caches by it, and each Propose asked both, so a 50k-point scan was hashed twice."""
+    known = _DIGESTS.get(scan)
+    if known is None:
+        digest = hashlib.sha1()
+        for a in (scan.xyz, scan.normal, scan.rgb):
+            digest.update(np.ascontiguousarray(a).tobytes())
+        known = _DIGESTS[scan] = digest.hexdigest()
+    return known
+
+
+_DIGESTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # scan_digest's, while the scan lives
 
 
 def edge_weights(xyz: np.ndarray, features: np.ndarray, edges: np.ndarray) -> np.ndarray:

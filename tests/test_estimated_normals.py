@@ -107,3 +107,15 @@ def test_a_scan_with_estimated_normals_is_also_labeled_on_its_full_weight_cut(mo
         else:
             assert len(taken) == 1 and not np.array_equal(both[1], one[1])
     assert P.second_cut(loaded) is P.second_cut(loaded)  # remembered per scan
+
+
+def test_one_digest_serves_the_estimated_normals_answer_and_the_second_cut():
+    import pipeline.superpoints as S
+
+    xyz, normal = lumpy_sphere(points=500)
+    given, loaded = make_scan(xyz, normal=normal), make_scan(xyz)
+    assert S.scan_digest(given) == S.scan_digest(make_scan(xyz.copy(), normal=normal.copy()))  # by content
+    assert S.scan_digest(given) != S.scan_digest(loaded)  # other normals
+    assert S.scan_digest(given) != S.scan_digest(replace(given, rgb=given.rgb + 1))  # other colors: another cut
+    normals_estimated(loaded)
+    assert S._ESTIMATED[S.scan_digest(loaded)] is True and S._DIGESTS[loaded] == S.scan_digest(loaded)

@@ -38,7 +38,7 @@ from pipeline.features import Moments, features, hull_points, moments
 from pipeline.instances import LEAST, contact, edge_features, edge_samples, group, instance_targets, smallest_instances, typical_sizes
 from pipeline.segmentation import Segmentation
 from pipeline.transfer import shape_references
-from pipeline.superpoints import Superpoints, compute_superpoints, is_sparse, majority, normals_estimated
+from pipeline.superpoints import Superpoints, compute_superpoints, is_sparse, majority, normals_estimated, scan_digest
 
 if TYPE_CHECKING:
     from pipeline.scan import Scan
@@ -440,7 +440,7 @@ def for_scan(prompt: Prompt, scan: Scan) -> Prompt:
 
 def second_cut(scan: Scan) -> Superpoints:
     """The scan cut with its normals at full weight (as the training variant without normals)."""
-    digest = hashlib.sha1(np.ascontiguousarray(scan.xyz).tobytes() + np.ascontiguousarray(scan.normal).tobytes() + np.ascontiguousarray(scan.rgb).tobytes()).hexdigest()
+    digest = scan_digest(scan)
     sp = _SECOND.get(digest)
     if sp is None:
         sp = _SECOND[digest] = compute_superpoints(scan, estimated_normal_weight=1.0)
