@@ -80,7 +80,8 @@ class Preparation:
             self._progress(fraction, text)
 
     def _run(self) -> None:
-        from pipeline.apart import prepare_superpoints
+        from pipeline.apart import APART_ABOVE, cut_apart, prepare_superpoints
+        from pipeline.detectors.prototype import prepare_second_cut
         from pipeline.views import render_views
 
         try:
@@ -89,6 +90,10 @@ class Preparation:
             # at 2M points), which froze the server's clicks and websocket while a scan prepared
             self._superpoints = prepare_superpoints(self.scan, self._reg, progress=lambda f, t: self._report(share * f, t))
             self._sp_ready.set()
+            try:  # a scan without normals: the prototype labels it on this cut too (Propose cuts it itself if this failed)
+                prepare_second_cut(self.scan, cut_with=cut_apart if self.scan.n > APART_ABOVE else None)
+            except Exception:  # noqa: BLE001 - the scan's own cut is ready; Propose meets any error itself
+                pass
             if self._want_views:
                 self._report(share, f"rendering {len(self._angles)} views")
                 self._views = render_views(self.scan, angles=self._angles, size=self._size)

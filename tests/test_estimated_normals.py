@@ -9,7 +9,7 @@ from dataclasses import replace
 import numpy as np
 
 from pipeline.scan import estimate_normals, make_scan
-from pipeline.superpoints import compute_superpoints, normals_estimated
+from pipeline.superpoints import compute_superpoints, normals_estimated, scan_digest
 from tests.conftest import SHARED_DATA, needs_shared_data
 
 
@@ -119,3 +119,19 @@ def test_one_digest_serves_the_estimated_normals_answer_and_the_second_cut():
     assert S.scan_digest(given) != S.scan_digest(replace(given, rgb=given.rgb + 1))  # other colors: another cut
     normals_estimated(loaded)
     assert S._ESTIMATED[S.scan_digest(loaded)] is True and S._DIGESTS[loaded] == S.scan_digest(loaded)
+
+
+def test_the_preparation_makes_the_second_cut_of_a_scan_without_normals(monkeypatch):
+    """So the first Propose finds it remembered; a scan with a file's normals gets none."""
+    import pipeline.detectors.prototype as P
+    from pipeline.preparation import Preparation
+
+    xyz, normal = lumpy_sphere(points=3000, seed=3)
+    given, loaded = make_scan(xyz, normal=normal), make_scan(xyz)
+    P._SECOND.clear()
+    for scan in (given, loaded):
+        assert Preparation(scan, views=False).wait(60)
+    assert list(P._SECOND) == [scan_digest(loaded)]
+    assert same(P._SECOND[scan_digest(loaded)], compute_superpoints(loaded, estimated_normal_weight=1.0))
+    monkeypatch.setattr(P, "compute_superpoints", lambda *a, **k: (_ for _ in ()).throw(AssertionError("cut again")))
+    assert P.second_cut(loaded) is P._SECOND[scan_digest(loaded)]

@@ -438,16 +438,27 @@ def for_scan(prompt: Prompt, scan: Scan) -> Prompt:
     return Prompt(tensors=tensors, meta=meta)
 
 
-def second_cut(scan: Scan) -> Superpoints:
-    """The scan cut with its normals at full weight (as the training variant without normals)."""
+def second_cut(scan: Scan, cut_with=None) -> Superpoints:
+    """The scan cut with its normals at full weight (as the training variant without normals).
+    `cut_with`: as compute_superpoints' (the preparation's cuts a large scan in the cut worker)."""
     digest = scan_digest(scan)
     sp = _SECOND.get(digest)
     if sp is None:
-        sp = _SECOND[digest] = compute_superpoints(scan, estimated_normal_weight=1.0)
+        sp = _SECOND[digest] = compute_superpoints(scan, estimated_normal_weight=1.0, cut_with=cut_with)
         while len(_SECOND) > SECOND_CUTS:
             with contextlib.suppress(KeyError):  # another thread's Propose may have evicted it first
                 _SECOND.popitem(last=False)
     return sp
+
+
+def prepare_second_cut(scan: Scan, cut_with=None) -> bool:
+    """Make the scan's `second_cut` now when its normals were estimated (the preparation's thread,
+    after its superpoints: the first Propose on such a scan cost 1.2 s more for it), so Propose
+    finds it remembered. Whether it did."""
+    if SECOND_CUT_SHARE <= 0 or not normals_estimated(scan):
+        return False
+    second_cut(scan, cut_with)
+    return True
 
 
 def second_cut_probabilities(prompt: Prompt, scan: Scan, m: Moments, rot: np.ndarray) -> np.ndarray:
