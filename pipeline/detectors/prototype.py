@@ -411,9 +411,10 @@ SPARSE_PREFIX = "sparse_"  # the sparse model's tensors in the prompt (and its L
 # K=8 (`python -m tests.robustness --kinds 10k`, mIoU; without it 54.4 / 54.2 / 54.2 over seeds
 # 0 1 2): the sparse model alone 53.9 on seed 0 (Bottle 80.6 -> 77.4, StorageFurniture 47.9 ->
 # 50.4); fitted on the sparse rows and the first model's rows together, alone, 53.6; averaged
-# (0.5) 55.1 on seed 0; with two more 10k subsamples of each stored shape cut for its rows 55.2
-# alone, 55.4 / 55.2 / 54.4 averaged (mean 55.0, +0.7: the loss against canonical 58.5 -4.3 ->
-# -3.5); four more 54.0 alone, 54.7 averaged; its MLP alone (no kNN, no LightGBM) averaged 53.1.
+# (0.5, this code) 55.1 / 54.6 / 54.6 (mean 54.8, +0.5: the loss against canonical 58.5 -4.3 ->
+# -3.7); with two more 10k subsamples of each stored shape cut for its rows 55.2 alone, 55.4 /
+# 55.2 / 54.4 averaged (mean 55.0, +0.7, -3.5; 2 more 10k cuts per stored shape at each cold
+# tune); four more 54.0 alone, 54.7 averaged; its MLP alone (no kNN, no LightGBM) averaged 53.1.
 # Cost (`partslip bench detect`, 16 StorageFurniture shapes, loaded machine, CPU): cold tune from
 # the store 8.2 s -> 12.9 s, warm 5.9 s -> 9.8 s (its MLP, kNN and LightGBM fits). Off by default:
 # the gain is within the one-seed noise and the cost takes the tune over its 10 s target. The
