@@ -79,6 +79,13 @@ the mirrored scan's labels averaged in too (0.5) 54.7. On the 10k copies, test-t
 labeled also on a cut merging pieces of 4 points 54.1, on a k=10 cut 53.5, mirror averaged 54.2,
 smoothing weight 1 twice 52.1 (Bottle 80.6 -> 84.3, StorageFurniture 47.9 -> 38.3: handles
 smoothed into doors). Orientation is right on every Bottle test shape at 10k (seed 0).
+Next session (s9h11k): the 10k cut is not what loses. The superpoint oracle (each superpoint its
+true majority part, official mIoU, dev split seed 0) is 99.6 / 99.3 on Bottle and 84.3 / 82.2 on
+StorageFurniture (canonical / 10k) while the prototype gives 87.8 / 80.9 and 53.5 / 47.7, and
+orientation is right on every StorageFurniture test shape at 10k but one (no lid, no handle:
+labeled 0 either way). A second model fitted on the stored shapes' 10k-variant rows and averaged
+in on sparse scans (`prototype:sparse=1`) gave 10k 54.8 over seeds 0 1 2 against 54.3, for about
+4 s more CPU per tune: off (numbers at prototype.SPARSE_SHARE).
 """
 
 from __future__ import annotations
