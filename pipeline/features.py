@@ -82,8 +82,8 @@ smoothed into doors). Orientation is right on every Bottle test shape at 10k (se
 Next session (s9h11k): the 10k cut is not what loses. The superpoint oracle (each superpoint its
 true majority part, official mIoU, dev split seed 0) is 99.6 / 99.3 on Bottle and 84.3 / 82.2 on
 StorageFurniture (canonical / 10k) while the prototype gives 87.8 / 80.9 and 53.5 / 47.7, and
-orientation is right on every StorageFurniture test shape at 10k but one (no lid, no handle:
-labeled 0 either way). A second model fitted on the stored shapes' 10k-variant rows and averaged
+orientation is right on every StorageFurniture test shape at 10k but one (46896, which the prototype
+labels at 0 either way). A second model fitted on the stored shapes' 10k-variant rows and averaged
 in on sparse scans (`prototype:sparse=1`) gave 10k 54.8 over seeds 0 1 2 against 54.3, for about
 4 s more CPU per tune: off (numbers at prototype.SPARSE_SHARE).
 """
