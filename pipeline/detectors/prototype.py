@@ -411,7 +411,7 @@ SPARSE_PREFIX = "sparse_"  # the sparse model's tensors in the prompt (and its L
 # K=8 (`python -m tests.robustness --kinds 10k`, mIoU; without it 54.4 / 54.2 / 54.2 over seeds
 # 0 1 2): the sparse model alone 53.9 on seed 0 (Bottle 80.6 -> 77.4, StorageFurniture 47.9 ->
 # 50.4); fitted on the sparse rows and the first model's rows together, alone, 53.6; averaged
-# (0.5, this code) 55.1 / 54.6 / 54.6 (mean 54.8, +0.5: the loss against canonical 58.5 -4.3 ->
+# (0.5, this code) 55.1 / 54.6 / 54.7 (mean 54.8, +0.5: the loss against canonical 58.5 -4.3 ->
 # -3.7); with two more 10k subsamples of each stored shape cut for its rows 55.2 alone, 55.4 /
 # 55.2 / 54.4 averaged (mean 55.0, +0.7, -3.5; 2 more 10k cuts per stored shape at each cold
 # tune); four more 54.0 alone, 54.7 averaged; its MLP alone (no kNN, no LightGBM) averaged 53.1.
