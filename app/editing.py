@@ -190,6 +190,8 @@ class EditSession(History):
             graph, levels = self._regions.get(self.scan, self.levels or [self.superpoints])
             removed = np.zeros(self.scan.n)  # +1: a Ctrl-click's region, kept out; -1: a click's, kept in
             removed[old.removed], removed[old.added] = 1.0, -1.0
+            if region_mod.UNREMOVE and not negative and len(neg):  # a click where a Ctrl-click took too much: it is the instance's again
+                removed[region_mod.nearer(self.scan.xyz, int(point), np.array(neg, np.int64), removed > 0)] = 0.0
             add = region_mod.ADD and not negative and old.price is not None
             ball = beyond = None
             keep = np.array(pos, np.int64)  # what a Ctrl-click's region must leave in

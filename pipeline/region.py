@@ -216,6 +216,7 @@ LIP_ENDS = True  # ... only faces that end within LIP_REACH (not a frame or a ne
 LIP_OUTSIDE = False  # ... only outside the region's outline (its convex hull in its plane), not a handle plate on it
 LIP_PLANAR = 0.7  # ... where at least this share of the region faces along its main normal (|cos| > 0.9)
 BAND = 2.5  # app.editing: a further click adds only what lies within BAND times its distance to the instance (near_instance; 0: off)
+UNREMOVE = True  # app.editing: a further click frees what earlier Ctrl-clicks removed that lies nearer to it than to them (the REMOVED price and FIX_REMOVED; False: kept out)
 MIN_ATOM = 5  # smaller pieces of a superpoint are specks, not atoms
 # Scans of more points than this get their region graph and levels on the superpoints' own voxel
 # sample (pipeline.superpoints.voxel_sample): at 2M points the full point graph held ~1.8 GB and a

@@ -289,3 +289,33 @@ def test_a_further_click_in_a_missed_strip_adds_the_strip_not_the_flush_neighbou
         assert cKDTree(x[held]).query(x[new])[0].max() <= band * d + 1e-6  # within BAND times the click's distance of the instance
     else:  # without the band the click takes the whole superpoint, the neighbour with it
         assert new[far].all()
+
+
+def test_a_click_where_a_ctrl_click_took_too_much_frees_it(monkeypatch):
+    from dataclasses import replace
+
+    from pipeline import region
+    from pipeline.superpoints import Superpoints, adjacency, knn_edges
+
+    scan, _, _, grid = plane()
+    x = scan.xyz
+    panel = (grid[:, 0] < 0.4) & (grid[:, 1] < 0.4)
+    beside = (grid[:, 0] >= 0.4) & (grid[:, 1] < 0.4)  # the part's strip 0.4 <= x < 0.5, then a flush neighbour
+    labels = np.where(panel, 0, np.where(beside, 2 + (grid[:, 0] // 0.05).astype(np.int32), 1)).astype(np.int32)  # stripes
+    sp = Superpoints(labels, adjacency(labels, knn_edges(x, 10)))
+    at = lambda p: int(np.argmin(np.linalg.norm(grid - p, axis=1)))  # noqa: E731
+    strip = beside & (grid[:, 0] < 0.5)
+    got = {}
+    for unremove in (False, True):
+        monkeypatch.setattr(region, "UNREMOVE", unremove)
+        s = EditSession(scan, sp, parts=("door",))
+        inst = s.region_click(at([0.2, 0.2]), part=0)
+        assert iou(s.ins == inst, panel) > 0.9
+        # a Ctrl-click at 0.55 whose region took the strip too (as a re-solve running past a flush border does)
+        s.seeds[inst] = replace(s.seeds[inst], negative=(at([0.55, 0.2]),), removed=np.flatnonzero(beside))
+        s.region_click(at([0.45, 0.2]), part=0, instance=inst)  # the middle of the missed strip
+        got[unremove] = ((s.ins == inst)[strip].mean(), grid[s.seeds[inst].removed, 0].min())
+    # off: the strip stays priced out (REMOVED) and the walker's border keeps to it (FIX_REMOVED)
+    assert got[False][0] < 0.25 and got[False][1] < 0.5 - 1e-6
+    # on: what lies nearer to the click than to the Ctrl-click (x < 0.5) is no longer kept out, and the strip comes back
+    assert got[True][1] >= 0.5 - 1e-6 and got[True][0] > 0.35
