@@ -21,7 +21,8 @@ whole object (every small one). This needs no scale constant: a cabinet door and
 both stable, and the handle's own seed picks it.
 
 Further clicks on an instance: a Ctrl-click's region is what its seed would select on its own
-(`negative_region`), kept out, also by the point-level border (FIX_REMOVED); a further click adds
+(`negative_region`), kept out, also by the point-level border (FIX_REMOVED), until a further click
+lies nearer to it than to the Ctrl-click (UNREMOVE: a re-solve had taken the instance's own); a further click adds
 what its seed would select on its own (`positive_region`, ADD) at the instance's price, rather than
 re-solving at lower prices (that jumped to the next stable region, often the whole object). A
 region over MAX_SHARE of the scan is never taken for a part (a flush drawer's first click took 91%
@@ -84,6 +85,7 @@ LIP_ENDS = True  # ... only faces that end within LIP_REACH (not a frame or a ne
 LIP_OUTSIDE = False  # ... only outside the region's outline (its convex hull in its plane), not a handle plate on it
 LIP_PLANAR = 0.7  # ... where at least this share of the region faces along its main normal (|cos| > 0.9)
 BAND = 2.5  # app.editing: a further click adds only what lies within BAND times its distance to the instance (near_instance; 0: off)
+UNREMOVE = True  # app.editing: a further click frees what earlier Ctrl-clicks removed that lies nearer to it than to them (the REMOVED price and FIX_REMOVED; False: kept out)
 
 
 def region(
