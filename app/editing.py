@@ -4,16 +4,7 @@ Plain Python over numpy, no viser: the UI, the tests and the simulated annotator
 code. Every command takes the session lock (viser runs callbacks in a thread pool, and two tabs
 on one scan share one session), records a reversible change and schedules an autosave.
 
-A detector's part probabilities (8+ stored) lower a region click's size price by region.PROB
-times their log-odds; over 1 / PROB a point was free at any price, and since the detector sees a
-part, not its instances, one oven knob's click took the other knobs (IoU@1 0.99 -> 0.14), so
-LOGODDS_MAX caps them at 2.0. s9h12p, start states captured from `partslip simulate` with 8+
-stored, total clicks: Oven (tuned) 99 -> 74 (none: 82; cap 1.0: 78; +-3.33: 80); held out,
-StorageFurniture 37 -> 38, Bottle 2 -> 2. Not kept (store replays, 4-7 stored, Oven / Bottle /
-Refrigerator / StorageFurniture, main 142 / 46 / 112 / 180): a first click on a proposal bounded
-by near_instance 142 / 46 / 111 / 181; plus its Ctrl-click without the ANCHOR re-solve 145 / 55 /
-106 / 194; the annotator starting fresh under IoU 0.7: 145 / 48 / 107 / 186, or first clicking
-the proposal's own right part (accepting it): 147 / 49 / 115 / 200.
+LOGODDS_MAX (a cap on a detector's per-point log-odds) is measured in docs/region.md.
 """
 
 from __future__ import annotations
