@@ -28,8 +28,8 @@ instance of the part looks alike (COPIES_LIKE: its size 0.7-1.4 times), is free 
 From nothing (`/tmp/s8h12r/traj.py`, clicks with presses and junk removals): tuning set off 715
 -> on 714 (10 presses), held-out 1110 -> 1083 (6.81 -> 6.64 a instance; 5 presses, the legs of
 Table_28164 / _32932 / _33457); with a store (4+ stored replays) 1075 -> 1081, every loss a
-press that found nothing. So COPIES stays off (COPIES_UNDO, an Undo press after a junk-heavy one,
-lost the real copies with the junk: tuning 731 vs 734 pressing alone, not kept).
+press that found nothing. So COPIES stays off (an Undo press after a junk-heavy one lost the real copies
+with the junk: tuning 731 vs 734 pressing alone, not kept).
 """
 
 from __future__ import annotations
@@ -54,7 +54,6 @@ COPIES_COVERED = 0.5  # press only for a remaining instance no unclaimed instanc
 COPIES_LIKE = (0.7, 1.4)  # ... whose size over the labeled instance's lies in this range (a user sees it looks alike)
 COPIES_FREE = 0.5  # ... and of which at least this share is free for a copy (unlabeled or only proposed)
 COPIES_POINTS = (200, 0.05)  # press only for a labeled instance of at least this many points and at most this share of the scan
-COPIES_UNDO = 0.0  # after a press, Undo it (one more click) when its junk copies outnumber this many times its good ones (0: never)
 JUNK_MODE = "remove"  # "negative": Ctrl-clicks on a junk instance; "remove": the Remove tool (one click)
 
 
@@ -100,12 +99,9 @@ def annotate_regions(session, gt_sem: np.ndarray, gt_ins: np.ndarray, edges: np.
             session, gt_sem, gt_ins, part, done, claimed, ious, target, int((session.ins == instance).sum()),
         ):
             pressed.add(part)
-            ids = session.repeat(int(instance))  # "Label copies": one press, counted as one click
+            session.repeat(int(instance))  # "Label copies": one press, counted as one click
             clicks += 1
             out.presses += 1
-            if COPIES_UNDO and ids and _junk(session, gt_sem, gt_ins, part, done, ids) > COPIES_UNDO * _good(session, gt_sem, gt_ins, part, done, ids):
-                session.undo()  # more junk to remove than copies worth keeping: one Undo press
-                clicks += 1
         out.clicks += clicks
         out.instance_clicks.append(clicks)
         for t in THRESHOLDS:
@@ -190,7 +186,7 @@ def _unfinished(session, gt_sem, gt_ins, part: int, done: set[int], claimed: set
     """Whether a ground-truth instance of `part` not yet labeled is under `target` IoU with every
     unclaimed instance (the annotator's choice to press "Label copies": it may read the truth),
     its size over `size` lies in COPIES_LIKE and COPIES_FREE of it is free for a copy."""
-    free = (session.ins < 0) | ~getattr(session, "confirmed", np.zeros(len(session.ins), bool))
+    free = (session.ins < 0) | ~getattr(session, "confirmed", np.zeros(len(session.ins), bool))  # a test's plain session has none
     for g in set(np.unique(gt_ins[(gt_sem == part) & (gt_ins >= 0)]).tolist()) - done:
         truth = gt_ins == g
         if size and not COPIES_LIKE[0] <= truth.sum() / size <= COPIES_LIKE[1]:
@@ -201,17 +197,6 @@ def _unfinished(session, gt_sem, gt_ins, part: int, done: set[int], claimed: set
         if best is None or _iou(session.ins == best, truth) < target:
             return True
     return False
-
-
-def _good(session, gt_sem, gt_ins, part: int, done: set[int], ids: list[int]) -> int:
-    """How many of the copies `ids` the annotator would continue: each matches a ground-truth
-    instance of `part` not yet labeled at IoU >= FRESH_BELOW."""
-    rest = set(np.unique(gt_ins[(gt_sem == part) & (gt_ins >= 0)]).tolist()) - done
-    return sum(any(_iou(session.ins == i, gt_ins == g) >= FRESH_BELOW for g in rest) for i in ids)
-
-
-def _junk(session, gt_sem, gt_ins, part: int, done: set[int], ids: list[int]) -> int:
-    return len(ids) - _good(session, gt_sem, gt_ins, part, done, ids)
 
 
 def _best_instance(session, truth: np.ndarray, part: int, claimed: set[int]) -> int | None:
