@@ -189,9 +189,7 @@ class EditSession(History):
             base = np.zeros(self.scan.n, bool)
             base[old.base] = True
             other = ((self.ins >= 0) & ~held) * np.where(self.confirmed, 1.0, region_mod.PROPOSED)
-            logodds = None if self.probabilities is None else part_logodds(self.probabilities, part)
-            if logodds is not None and LOGODDS_MAX is not None:  # sure is cheap, never free: it sees the part, not the instance
-                logodds = np.minimum(logodds, LOGODDS_MAX)
+            logodds = self._logodds(part)
             graph, levels = self._regions.get(self.scan, self.levels or [self.superpoints])
             removed = np.zeros(self.scan.n)  # +1: a Ctrl-click's region, kept out; -1: a click's, kept in
             removed[old.removed], removed[old.added] = 1.0, -1.0
@@ -254,7 +252,7 @@ class EditSession(History):
             if copies and REPEAT_SOLVE:  # each copy as a click at its core would select it (pipeline.repeats)
                 graph, levels = self._regions.get(self.scan, self.levels or [self.superpoints])
                 other = np.where((self.ins >= 0) & ~free, np.where(self.confirmed, 1.0, region_mod.PROPOSED), 0.0)
-                logodds = None if self.probabilities is None else part_logodds(self.probabilities, part)
+                logodds = self._logodds(part)
                 price = self.seeds[instance].price if instance in self.seeds else None
                 copies = finish_copies(graph, levels, self.scan.xyz, copies, held, free, other, logodds, price, REPEAT_AGREE, REPEAT_DROP)
             if not copies:
@@ -374,6 +372,14 @@ class EditSession(History):
         with self.lock:
             ok = probabilities is not None and probabilities.shape == (self.scan.n, len(self.parts))
             self.probabilities = np.asarray(probabilities, np.float32) if ok else None
+
+    def _logodds(self, part: int) -> np.ndarray | None:
+        """(N,) the detector's log-odds of `part` as region solves take them (None: no detector),
+        capped at LOGODDS_MAX: sure is cheap, never free, since it sees the part, not the instance."""
+        if self.probabilities is None:
+            return None
+        logodds = part_logodds(self.probabilities, part)
+        return logodds if LOGODDS_MAX is None else np.minimum(logodds, LOGODDS_MAX)
 
     def flush(self) -> None:
         """Wait until the newest state is on disk (tests, shutdown)."""
