@@ -86,6 +86,36 @@ orientation is right on every StorageFurniture test shape at 10k but one (46896,
 labels at 0 either way). A second model fitted on the stored shapes' 10k-variant rows and averaged
 in on sparse scans (`prototype:sparse=1`) gave 10k 54.8 over seeds 0 1 2 against 54.3, for about
 4 s more CPU per tune: off (numbers at prototype.SPARSE_SHARE).
+Next session (s10h11k), 10k copies, K=8, seed 0 unless said (`python -m tests.robustness --kinds
+10k`, mIoU with Bottle / StorageFurniture / Table; main 54.4 = 80.6 / 47.9 / 34.6, reproduced; seeds
+1 2 54.2 each), none kept (the experiments: /tmp/s10h11k/experiments_all.diff). Which superpoints
+flip (`/tmp/s10h11k/flip.py`): against the same test shape's 50k superpoints of the same true part,
+the 10k ones sit lower on log1p(degree) (-0.9 training standard deviations: the 4-neighbour graph)
+and on the two largest spreads (-0.8, -0.6: the finer cut), and Bottle_3615's lid pieces
+(lid recall 1.00 -> 0.83) are thin patches whose main axis lies around the cap instead of up it (smallest
+spread -1.7, main axis y -1.3, x +1.1): they look like the body's wall; the stored shapes' 10k
+variant rows show the same shifts (degree -1.2, spreads -0.4), so the model has seen them. Point
+accuracy falls in superpoints of every size (Bottle 3-20 points 0.93-0.96, 100+ 0.99; StorageFurniture
+100+ 0.94 -> 0.91), not in the finest alone; each member alone loses as much (MLP 56.9 -> 50.4, kNN
+53.0 -> 47.4, LightGBM 54.9 -> 49.4; the three together 58.8 -> 54.4). Tried: degree counted on a
+10-neighbour graph on sparse scans (train and test) 53.7 (canonical 58.1, no normals 56.2), with
+that graph also for the neighbour context and smoothing 53.0; the scan upsampled 5x (copies jittered
+in the tangent plane within 0.5 / 1.0 of the neighbour spacing) and labeled on its dense cut, the
+points' mean over their copies, 54.1 / 54.1 (its cut is no coarser: Bottle_3615 923 / 717
+superpoints against 814); the sparse cut (train variants and test) at k 10, reg 0.2 48.0 (77.8 /
+37.0 / 29.2: handles), k 6, reg 0.2 54.0 (81.2 / 50.2 / 30.6; canonical 57.0); k 4 with position
+weight 0.1 and reg 0.2, which matches the 50k cut's superpoint count with the same oracle
+(Bottle_3615 632 against 631, StorageFurniture_45526 206 against 208; the 4-neighbour graph is
+connected, and reg alone barely coarsens it) 53.8 (78.4 / 52.5 / 30.5; canonical 58.7 / 51.9);
+test-time ensembles of the own cut with other cuts of the 10k scan, per-point probabilities averaged
+onto the own superpoints (training unchanged, so canonical and no normals bit for bit): k 6 reg 0.2,
+k 5, merge size 3 54.7 (83.5 / 46.6 / 34.0; seeds 1 2 54.9; 3-seed mean 54.8, +0.5, as sparse=1,
+for three more cuts per Propose), with sparse=1 too 54.9, k 6 reg 0.2 alone 53.5 (83.5 / 46.0 /
+31.1), k 5 + merge size 3 + position 0.3 54.1, position 0.1 reg 0.2 54.1 (82.2 / 49.7 / 30.3), three
+80% subsamples (cut, labeled, the rest by nearest point) 53.9. Every lever is a trade between the
+categories (a coarser cut or more smoothing: Bottle up, StorageFurniture handles and Table down; a
+cut matching the 50k one: StorageFurniture up, Bottle and Table down), and none moved the mean past
+the one-seed noise.
 """
 
 from __future__ import annotations
