@@ -88,8 +88,8 @@ in on sparse scans (`prototype:sparse=1`) gave 10k 54.8 over seeds 0 1 2 against
 4 s more CPU per tune: off (numbers at prototype.SPARSE_SHARE).
 Next session (s10h11k), 10k copies, K=8, seed 0 unless said (`python -m tests.robustness --kinds
 10k`, mIoU with Bottle / StorageFurniture / Table; main 54.4 = 80.6 / 47.9 / 34.6, reproduced; seeds
-1 2 54.2 each), none kept (the experiments: /tmp/s10h11k/experiments_all.diff). Which superpoints
-flip (`/tmp/s10h11k/flip.py`): against the same test shape's 50k superpoints of the same true part,
+1 2 54.2 each), none kept. Which superpoints
+flip: against the same test shape's 50k superpoints of the same true part,
 the 10k ones sit lower on log1p(degree) (-0.9 training standard deviations: the 4-neighbour graph)
 and on the two largest spreads (-0.8, -0.6: the finer cut), and Bottle_3615's lid pieces
 (lid recall 1.00 -> 0.83) are thin patches whose main axis lies around the cap instead of up it (smallest
