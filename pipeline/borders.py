@@ -47,6 +47,17 @@ affinity adds few (Oven at 0.05: 4.4% -> 4.5%), LEARNED_CREASE 0.15 against CREA
 ground truth, LEARNED_CREASE 0.15 / 0.05; hand): Oven 162 / 155 (hand 154, 55 instances),
 Refrigerator 160 / 164 (hand 168, 21), Table 594 / 627 (86), StorageFurniture with the store's model
 239 / 238 (39). So Oven's loss is the finer atoms, which Table needs: the crease stays.
+ODDS_MEASURED (s10h12s): ODDS 10 -> 3. Why Table lost with 8+ stored (by store size 4-7 6.52, 8-15
+8.21 clicks per instance): mostly which shapes come late (the 8+ rows' own from-nothing clicks 9.10
+against 8.05; Table_32052 and _23372 cost the same at every store size), and the border model's
+luck: Table_34617's 5-stored start state costs 115 clicks with its own store's model and 130-147
+with any of eight other stores' models (4-12 shapes). Replays of Table's 18 captured 4+ start
+states (`/tmp/s10h12s/rep.py`, store's model and probabilities as simulate gives them): 1579 clicks;
+without the detector's probabilities 1589, hand borders 1718, no proposal 1627, the 7-stored model
+at 8+ 555 -> 549 and 475 -> 485: neither more shapes nor the probabilities make 8+ worse. The
+learned border counts too little: ODDS 30 1634, 10 1579, 3 1425 (4-7 stored 549 -> 493, 8+ 1030 ->
+932). `partslip simulate` orders 1-2 (the issue 12 orders; clicks per instance with 4+ stored,
+10 -> 3): see the report of s10h12s in the session note.
 """
 
 from __future__ import annotations
@@ -249,7 +260,7 @@ def same_probability(text: str, scan: Scan, edges: np.ndarray) -> np.ndarray:
 
 
 COMBINE = "multiply"  # how the hand affinity and P(same) combine (combine)
-ODDS = 10.0  # P(same)'s odds are scaled by this: the fit is on about balanced edges (~0.5% of a scan's cross a border), and stored labels are noisy (replays of SF captures, models fit on a simulated store: 4+ stored 273 clicks at 1, 239 at 10, hand 253)
+ODDS = 3.0  # P(same)'s odds are scaled by this: the fit is on about balanced edges (~0.5% of a scan's cross a border), and stored labels are noisy (see ODDS_MEASURED)
 
 
 def combine(hand: np.ndarray, same: np.ndarray, how: str | None = None) -> np.ndarray:

@@ -153,3 +153,18 @@ def test_simulate_skip_leaves_out_the_first_shapes(tmp_path):
     args = _demo_args(tmp_path, "--category", "Kettle", "--detector", "simulated", "--skip", "1", "--json", str(out))
     assert simulate.run(args) == 0
     assert [s["id"] for s in json.loads(out.read_text())["shapes"]] == ["Kettle_1"]
+
+
+def test_a_seam_the_model_is_sure_of_splits_the_straddling_superpoint(monkeypatch):
+    """A border the classifier calls 95% sure (P(same) 0.05) falls under LEARNED_CREASE once its
+    odds are scaled by ODDS (3: 0.136), so the superpoint straddling the seam splits into atoms
+    and one click selects one front; at the old ODDS 10 (0.345) it stayed one atom."""
+    scan, sp = flush_fronts(seam=1.0)
+
+    def sure(text, s, edges):
+        return np.where(s.ins[edges[:, 0]] != s.ins[edges[:, 1]], 0.05, 0.95)
+
+    monkeypatch.setattr(borders, "same_probability", sure)
+    assert _click_left(scan, sp, "tree stand-in") > 0.95
+    monkeypatch.setattr(borders, "ODDS", 10.0)
+    assert _click_left(scan, sp, "tree stand-in") < 0.8
