@@ -56,8 +56,12 @@ states (`/tmp/s10h12s/rep.py`, store's model and probabilities as simulate gives
 without the detector's probabilities 1589, hand borders 1718, no proposal 1627, the 7-stored model
 at 8+ 555 -> 549 and 475 -> 485: neither more shapes nor the probabilities make 8+ worse. The
 learned border counts too little: ODDS 30 1634, 10 1579, 3 1425 (4-7 stored 549 -> 493, 8+ 1030 ->
-932). `partslip simulate` orders 1-2 (the issue 12 orders; clicks per instance with 4+ stored,
-10 -> 3): see the report of s10h12s in the session note.
+932). `partslip simulate --orders 2` (clicks per instance with 4+ stored, 10 -> 3; from nothing
+unchanged: no store, hand borders): Table 7.82 -> 6.74 (216 instances), StorageFurniture 4.46 ->
+4.36 (147), Oven 3.07 -> 3.06 (88), Refrigerator 5.35 -> 5.81 (26; one shape, _11846 at 6 stored,
+22 -> 38), Bottle 2.73 -> 2.85 (26; _4403 at 12 stored 1 -> 5); mean of the five 4.69 -> 4.56.
+With 1-3 stored Oven 207 -> 216 and Refrigerator 146 -> 161 clicks (a model of few shapes is
+trusted more too).
 """
 
 from __future__ import annotations
