@@ -52,7 +52,7 @@ ODDS_MEASURED (s10h12s): ODDS 10 -> 3. Why Table lost with 8+ stored (by store s
 against 8.05; Table_32052 and _23372 cost the same at every store size), and the border model's
 luck: Table_34617's 5-stored start state costs 115 clicks with its own store's model and 130-147
 with any of eight other stores' models (4-12 shapes). Replays of Table's 18 captured 4+ start
-states (`/tmp/s10h12s/rep.py`, store's model and probabilities as simulate gives them): 1579 clicks;
+states (the store's model and probabilities as simulate gives them): 1579 clicks;
 without the detector's probabilities 1589, hand borders 1718, no proposal 1627, the 7-stored model
 at 8+ 555 -> 549 and 475 -> 485: neither more shapes nor the probabilities make 8+ worse. The
 learned border counts too little: ODDS 30 1634, 10 1579, 3 1425 (4-7 stored 549 -> 493, 8+ 1030 ->
