@@ -26,6 +26,7 @@ from pipeline.segmentation import Segmentation
 from pipeline.region import RegionCache, compute_levels, negative_region, part_logodds, positive_region
 from pipeline.region import region as region_of
 from pipeline.repeats import find_copies, finish_copies
+import pipeline.click_rules as click_rules
 import pipeline.region as region_mod
 from pipeline.superpoints import Superpoints
 
@@ -193,42 +194,42 @@ class EditSession(History):
             graph, levels = self._regions.get(self.scan, self.levels or [self.superpoints])
             removed = np.zeros(self.scan.n)  # +1: a Ctrl-click's region, kept out; -1: a click's, kept in
             removed[old.removed], removed[old.added] = 1.0, -1.0
-            if region_mod.UNREMOVE and not negative and len(neg):  # a click where a Ctrl-click took too much: it is the instance's again
-                removed[region_mod.nearer(self.scan.xyz, int(point), np.array(neg, np.int64), removed > 0)] = 0.0
+            if click_rules.UNREMOVE and not negative and len(neg):  # a click where a Ctrl-click took too much: it is the instance's again
+                removed[click_rules.nearer(self.scan.xyz, int(point), np.array(neg, np.int64), removed > 0)] = 0.0
             add = region_mod.ADD and not negative and old.price is not None
             ball = beyond = None
             keep = np.array(pos, np.int64)  # what a Ctrl-click's region must leave in
-            if negative and not len(keep) and region_mod.ANCHOR:  # a proposal never clicked: its far end stays
-                keep = np.array([region_mod.farthest_point(self.scan.xyz, np.flatnonzero(held), point)])
+            if negative and not len(keep) and click_rules.ANCHOR:  # a proposal never clicked: its far end stays
+                keep = np.array([click_rules.farthest_point(self.scan.xyz, np.flatnonzero(held), point)])
             if negative:
                 taken = negative_region(graph, levels, np.array([point]), keep)
-                removed[region_mod.nearer(self.scan.xyz, point, keep, taken)] = 1.0
+                removed[click_rules.nearer(self.scan.xyz, point, keep, taken)] = 1.0
             elif add:
-                limit = int(region_mod.ADD_LIMIT * held.sum()) if region_mod.ADD_LIMIT else None
+                limit = int(click_rules.ADD_LIMIT * held.sum()) if click_rules.ADD_LIMIT else None
                 got = positive_region(
                     graph, levels, np.array([point]), np.array(neg, np.int64), other, logodds, removed > 0, old.price, limit,
                 )
                 if limit is not None and got.sum() > limit:  # even the click's finest atom is too big: what lies near it
-                    ball = region_mod.near_click(self.scan.xyz, int(point), held)
+                    ball = click_rules.near_click(self.scan.xyz, int(point), held)
                     got &= ball
-                if region_mod.BAND:  # a click in the middle of a missed strip: the strip is about twice as thick
-                    near = region_mod.near_instance(self.scan.xyz, int(point), held, got)
+                if click_rules.BAND:  # a click in the middle of a missed strip: the strip is about twice as thick
+                    near = click_rules.near_instance(self.scan.xyz, int(point), held, got)
                     beyond, got = got & ~near & ~held, near
-                removed[region_mod.nearer(self.scan.xyz, point, np.array(neg, np.int64), got)] = -1.0
+                removed[click_rules.nearer(self.scan.xyz, point, np.array(neg, np.int64), got)] = -1.0
             solve_removed = removed if beyond is None else np.where(beyond & (removed == 0), 1.0, removed)  # this solve keeps it out too
             args = (keep, np.array(neg, np.int64), base, other, logodds, old.price, solve_removed, not negative and not add)
             mask, price = region_of(graph, levels, *args)
-            if negative and region_mod.ONLY_REMOVES:
+            if negative and click_rules.ONLY_REMOVES:
                 mask &= held  # a Ctrl-click only takes away: its re-solve never grows the instance
             if ball is not None:
                 mask = held | (mask & ball)
             if beyond is not None:  # ... nor what lies past the band, even where the seed's atom runs on
                 mask &= ~beyond
-            if not negative and region_mod.ONLY_ADDS:
+            if not negative and click_rules.ONLY_ADDS:
                 mask |= held  # a click only adds: it says nothing against what the instance holds
-            if not negative and region_mod.LIP:  # a planar region takes its raised frame (a door panel's)
+            if not negative and click_rules.LIP:  # a planar region takes its raised frame (a door panel's)
                 free = ((self.ins < 0) | held | ~self.confirmed) & (removed <= 0)
-                mask |= region_mod.lip(self.scan.xyz, self.scan.normal, graph, mask, free)
+                mask |= click_rules.lip(self.scan.xyz, self.scan.normal, graph, mask, free)
             idx = np.flatnonzero(mask | held)
             sem_new = np.where(mask[idx], part, -1).astype(np.int32)
             ins_new = np.where(mask[idx], instance, -1).astype(np.int32)

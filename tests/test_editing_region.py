@@ -192,7 +192,7 @@ def plane(n: int = 60):
 
 
 def test_a_further_click_on_a_too_big_atom_adds_only_what_lies_near_it():
-    from pipeline import region
+    from pipeline import click_rules
 
     scan, sp, corner, grid = plane()
     x = scan.xyz  # the grid, centred and scaled by make_scan
@@ -205,7 +205,7 @@ def test_a_further_click_on_a_too_big_atom_adds_only_what_lies_near_it():
     s.region_click(click, part=0, instance=inst)
     new = (s.ins == inst) & ~held
     assert new[click] and new.sum() < 0.5 * scan.n  # not the whole rest of the plane
-    assert np.linalg.norm(x[new] - x[click], axis=1).max() <= region.NEAR_CLICK * d + 1e-6
+    assert np.linalg.norm(x[new] - x[click], axis=1).max() <= click_rules.NEAR_CLICK * d + 1e-6
 
 
 def lipped_door(width: int):
@@ -241,17 +241,17 @@ def lipped_door(width: int):
 
 
 def test_a_click_on_a_door_panel_takes_its_raised_frame_but_not_a_plate_on_it_or_a_frame_that_goes_on(monkeypatch):
-    from pipeline import region
+    from pipeline import click_rules
 
     scan, face, sp = lipped_door(width=3)
     click = int(seed_of(scan, face == 0)[0])
     frame = face == 2
     s = EditSession(scan, sp, parts=("door",))
-    monkeypatch.setattr(region, "LIP", 0.0)
+    monkeypatch.setattr(click_rules, "LIP", 0.0)
     alone = s.ins == s.region_click(click, part=0)
     assert iou(alone, face == 0) > 0.95 and (alone & frame).mean() < 0.05  # the concave step cuts the frame off
-    monkeypatch.setattr(region, "LIP", 3.0)
-    monkeypatch.setattr(region, "LIP_OUTSIDE", True)
+    monkeypatch.setattr(click_rules, "LIP", 3.0)
+    monkeypatch.setattr(click_rules, "LIP_OUTSIDE", True)
     s = EditSession(scan, sp, parts=("door",))
     got = s.ins == s.region_click(click, part=0)
     assert (got & frame).sum() > 0.95 * frame.sum() and not (got & (face == 4)).any()
@@ -264,10 +264,10 @@ def test_a_click_on_a_door_panel_takes_its_raised_frame_but_not_a_plate_on_it_or
 
 @pytest.mark.parametrize("band", [2.5, 0.0])
 def test_a_further_click_in_a_missed_strip_adds_the_strip_not_the_flush_neighbour_its_atom_runs_on_into(monkeypatch, band):
-    from pipeline import region
+    from pipeline import click_rules
     from pipeline.superpoints import Superpoints, adjacency, knn_edges
 
-    monkeypatch.setattr(region, "BAND", band)
+    monkeypatch.setattr(click_rules, "BAND", band)
     scan, _, _, grid = plane()
     x = scan.xyz
     panel = (grid[:, 0] < 0.4) & (grid[:, 1] < 0.4)
@@ -311,7 +311,7 @@ def test_a_part_the_detector_is_sure_of_everywhere_still_gives_one_instance_a_cl
 def test_a_click_where_a_ctrl_click_took_too_much_frees_it(monkeypatch):
     from dataclasses import replace
 
-    from pipeline import region
+    from pipeline import click_rules
     from pipeline.superpoints import Superpoints, adjacency, knn_edges
 
     scan, _, _, grid = plane()
@@ -324,7 +324,7 @@ def test_a_click_where_a_ctrl_click_took_too_much_frees_it(monkeypatch):
     strip = beside & (grid[:, 0] < 0.5)
     got = {}
     for unremove in (False, True):
-        monkeypatch.setattr(region, "UNREMOVE", unremove)
+        monkeypatch.setattr(click_rules, "UNREMOVE", unremove)
         s = EditSession(scan, sp, parts=("door",))
         inst = s.region_click(at([0.2, 0.2]), part=0)
         assert iou(s.ins == inst, panel) > 0.9

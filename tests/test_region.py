@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from pipeline import click_rules
 from pipeline import region as rg
 from pipeline import region_graph
 from pipeline.scan import make_scan
@@ -162,9 +163,9 @@ def test_nearer_keeps_the_points_of_a_region_nearer_the_click_than_the_other_see
     xyz = np.stack([np.arange(10.0), np.zeros(10), np.zeros(10)], axis=1)
     among = np.ones(10, bool)
     among[9] = False
-    got = rg.nearer(xyz, 8, np.array([0]), among)
+    got = click_rules.nearer(xyz, 8, np.array([0]), among)
     assert got.tolist() == [False] * 5 + [True] * 4 + [False]  # beyond halfway to point 0, and not outside `among`
-    assert (rg.nearer(xyz, 8, np.zeros(0, np.int64), among) == among).all()
+    assert (click_rules.nearer(xyz, 8, np.zeros(0, np.int64), among) == among).all()
 
 
 def test_a_further_click_adds_no_more_than_its_limit(scene):

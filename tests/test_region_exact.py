@@ -3,7 +3,7 @@
 import numpy as np
 from scipy.spatial import cKDTree
 
-import pipeline.region as rg
+import pipeline.click_rules as click_rules
 
 
 def _cloud(seed: int, n: int = 3000) -> tuple[np.ndarray, np.ndarray]:
@@ -22,7 +22,7 @@ def test_nearest_matches_the_default_tree_with_ties():
     points, query = xyz[:2000], np.r_[xyz[2000:], xyz[:30] + 0.0]  # queries on duplicated points: ties
     for bound in (0.01, 0.05, np.inf):
         want = cKDTree(points).query(query, distance_upper_bound=bound)
-        got = rg._nearest(points, query, bound)
+        got = click_rules._nearest(points, query, bound)
         assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
 
 
@@ -31,7 +31,7 @@ def test_within_matches_brute_force():
     points, query = xyz[:1500], xyz[1500:]
     for reach in (0.004, 0.02, 0.1, 0.5):
         want = cKDTree(points).query(query, distance_upper_bound=reach * (1 + 1e-9))[0] <= reach
-        got = rg._within(points, query, reach)
+        got = click_rules._within(points, query, reach)
         assert np.array_equal(got, want)
 
 
@@ -41,7 +41,7 @@ def test_facing_near_drops_only_points_lip_drops():
     axis = np.array([0.0, 0.0, 1.0])
     along, near_along = normal[region] @ axis, normal[rest] @ axis
     facing = rest[np.abs(near_along) > 0.9]
-    kept = rg._facing_near(xyz[region], along, xyz[facing], normal[facing] @ axis, facing, 0.05)
+    kept = click_rules._facing_near(xyz[region], along, xyz[facing], normal[facing] @ axis, facing, 0.05)
     d, j = cKDTree(xyz[region]).query(xyz[facing], distance_upper_bound=0.05)
     ok = np.isfinite(d)
     same = np.zeros(len(facing), bool)
@@ -60,5 +60,5 @@ def test_in_box_matches_the_float64_test():
         lo[0] = float(xyz[rng.integers(5000), 0])  # bounds on a point, and between two floats
         hi[1] = np.nextafter(float(xyz[rng.integers(5000), 1]), -2.0)
         want = np.flatnonzero(np.all((xyz >= lo) & (xyz <= hi), axis=1) & among)
-        assert np.array_equal(rg._in_box(xyz, lo, hi, among), want)
-        assert np.array_equal(rg._in_box(xyz.astype(np.float64), lo, hi, among), want)
+        assert np.array_equal(click_rules._in_box(xyz, lo, hi, among), want)
+        assert np.array_equal(click_rules._in_box(xyz.astype(np.float64), lo, hi, among), want)
