@@ -47,7 +47,7 @@ affinity adds few (Oven at 0.05: 4.4% -> 4.5%), LEARNED_CREASE 0.15 against CREA
 ground truth, LEARNED_CREASE 0.15 / 0.05; hand): Oven 162 / 155 (hand 154, 55 instances),
 Refrigerator 160 / 164 (hand 168, 21), Table 594 / 627 (86), StorageFurniture with the store's model
 239 / 238 (39). So Oven's loss is the finer atoms, which Table needs: the crease stays.
-ODDS_MEASURED (s10h12s): ODDS 10 -> 3. Why Table lost with 8+ stored (by store size 4-7 6.52, 8-15
+ODDS 10 -> 3 (s10h12s). Why Table lost with 8+ stored (by store size 4-7 6.52, 8-15
 8.21 clicks per instance): mostly which shapes come late (the 8+ rows' own from-nothing clicks 9.10
 against 8.05; Table_32052 and _23372 cost the same at every store size), and the border model's
 luck: Table_34617's 5-stored start state costs 115 clicks with its own store's model and 130-147
@@ -264,7 +264,7 @@ def same_probability(text: str, scan: Scan, edges: np.ndarray) -> np.ndarray:
 
 
 COMBINE = "multiply"  # how the hand affinity and P(same) combine (combine)
-ODDS = 3.0  # P(same)'s odds are scaled by this: the fit is on about balanced edges (~0.5% of a scan's cross a border), and stored labels are noisy (see ODDS_MEASURED)
+ODDS = 3.0  # P(same)'s odds are scaled by this: the fit is on about balanced edges (~0.5% of a scan's cross a border), and stored labels are noisy (10 -> 3 is measured in the module docstring)
 
 
 def combine(hand: np.ndarray, same: np.ndarray, how: str | None = None) -> np.ndarray:
