@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from app.commands import simulate
+from app.commands.simulate_report import trend
 from app.editing import EditSession, global_instances
 from pipeline.demo import generate, write_demo_project
 from pipeline.errors import ScanError
@@ -144,8 +145,8 @@ def test_trend_is_the_within_shape_slope_per_doubling_of_the_store():
             clicks = base - 5 * np.log2(1 + stored)  # 5 clicks fewer each time the store doubles
             rows.append({"id": shape, "stored": stored, "clicks": clicks + (1 if shape == "easy" and stored == 3 else 0), "scratch_clicks": base})
     rows.append({"id": "easy", "stored": 0, "clicks": 500, "scratch_clicks": 20})  # no prompt yet: left out
-    t = simulate.trend(rows)
+    t = trend(rows)
     assert t["clicks_per_doubling"] == pytest.approx(-5, abs=0.3) and 0 < t["se"] < 1
     assert t["labelings"] == 6 and t["shapes"] == 2
     # each shape seen at one store size only (one order): no within-shape slope
-    assert simulate.trend([{"id": "a", "stored": 1, "clicks": 3, "scratch_clicks": 5}, {"id": "b", "stored": 2, "clicks": 1, "scratch_clicks": 5}]) is None
+    assert trend([{"id": "a", "stored": 1, "clicks": 3, "scratch_clicks": 5}, {"id": "b", "stored": 2, "clicks": 1, "scratch_clicks": 5}]) is None

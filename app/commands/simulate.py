@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.commands.simulate_report import by_store_size, print_tables, summary, trend  # noqa: F401 (by_store_size, trend: callers' names)
+from app.commands.simulate_report import print_tables, summary
 
 TARGET_IOU = 0.9
 MAX_CLICKS = 200
