@@ -26,7 +26,6 @@ WALL = 0.01  # ... and by this factor where the edge passes through a sampled su
 WALL_RADIUS = 1.5  # ... a wall point lies within this many point spacings of the edge's middle
 WALL_ACROSS = 0.5  # ... and faces across the edge's surface: |cos| to both ends' normals below this
 CREASE = 0.05  # point edges below this affinity split a superpoint into atoms
-BORDERS_IN = "both"  # a learned affinity sets the cut's capacities and the atoms ("both") or the atoms only ("atoms")
 LEARNED_CREASE = 0.15  # ... with a learned border affinity (hand x P(same)): leave-one-out on fused Table, best reachable IoU 0.77 at 0.05, 0.81 at 0.15, 0.80 at 0.3
 MIN_ATOM = 5  # smaller pieces of a superpoint are specks, not atoms
 # Scans of more points than this get their region graph and levels on the superpoints' own voxel
@@ -50,7 +49,6 @@ class PointGraph:
     xyz: np.ndarray | None = None  # (N, 3) the scan's points (a sampled graph's), not copied
     tree: cKDTree | None = None  # over the sample's points
     crease: float = CREASE  # edges below this affinity split superpoints into atoms (LEARNED_CREASE: a learned affinity)
-    split: np.ndarray | None = None  # (E,) the affinity atoms split by, where it is not `affinity` (BORDERS_IN "atoms")
     spacing: float = 0.0  # median kNN edge length (the sample's on a sampled graph)
 
     @property
@@ -89,7 +87,7 @@ def point_graph(scan: Scan, k: int = 10, max_points: int | None = None, borders:
         sub = scan.subset(grid.idx)
         g = point_graph(sub, k, max_points=grid.idx.size, borders=borders)
         return PointGraph(
-            g.edges, g.affinity, g.degree, g.weights, grid.idx, sample_of_points(grid, scan.xyz), scan.xyz, cKDTree(sub.xyz), g.crease, g.split, g.spacing,
+            g.edges, g.affinity, g.degree, g.weights, grid.idx, sample_of_points(grid, scan.xyz), scan.xyz, cKDTree(sub.xyz), g.crease, g.spacing,
         )
     edges = knn_edges(scan.xyz, k)
     u, v = edges[:, 0], edges[:, 1]
@@ -107,20 +105,16 @@ def point_graph(scan: Scan, k: int = 10, max_points: int | None = None, borders:
     spacing = float(np.median(d)) if len(d) else 0.0
     if WALL < 1.0 and len(d):
         affinity = np.where(walls(x, n, edges, spacing), affinity * WALL, affinity)
-    crease, split = CREASE, None
-    if borders:
+    crease = CREASE
+    if borders:  # a learned affinity sets both the cut's capacities and the atoms
         from pipeline import borders as learned
 
-        combined = learned.combine(affinity, learned.same_probability(borders, scan, edges))
+        affinity = learned.combine(affinity, learned.same_probability(borders, scan, edges))
         crease = LEARNED_CREASE
-        if BORDERS_IN == "atoms":
-            split = combined
-        else:
-            affinity = combined
     degree = np.bincount(u, affinity, scan.n) + np.bincount(v, affinity, scan.n)
     n_ = scan.n
     weights = sparse.coo_matrix((np.r_[affinity, affinity], (np.r_[u, v], np.r_[v, u])), shape=(n_, n_)).tocsr()
-    return PointGraph(edges, affinity, degree, weights, crease=crease, split=split, spacing=spacing)
+    return PointGraph(edges, affinity, degree, weights, crease=crease, spacing=spacing)
 
 
 def walls(x: np.ndarray, n: np.ndarray, edges: np.ndarray, spacing: float, k: int = 8) -> np.ndarray:
@@ -199,8 +193,7 @@ def atoms(graph: PointGraph, labels: np.ndarray, min_size: int = MIN_ATOM) -> np
     under `min_size` points rejoin their superpoint's largest piece. So a cut can run through a
     superpoint that straddles a crease."""
     e = graph.edges
-    split = graph.affinity if graph.split is None else graph.split
-    keep = (labels[e[:, 0]] == labels[e[:, 1]]) & (split >= graph.crease)
+    keep = (labels[e[:, 0]] == labels[e[:, 1]]) & (graph.affinity >= graph.crease)
     n = graph.n
     adj = sparse.coo_matrix((np.ones(int(keep.sum())), (e[keep, 0], e[keep, 1])), shape=(n, n))
     comp = connected_components(adj, directed=False)[1].astype(np.int64)
