@@ -116,6 +116,26 @@ for three more cuts per Propose), with sparse=1 too 54.9, k 6 reg 0.2 alone 53.5
 categories (a coarser cut or more smoothing: Bottle up, StorageFurniture handles and Table down; a
 cut matching the 50k one: StorageFurniture up, Bottle and Table down), and none moved the mean past
 the one-seed noise.
+Measured and not kept (s11k10; the code is not in the repo): sparse scans also take the label transfer from the stored shapes
+(blended at 0.6, at most 8 references), which does not depend on the
+cut, but only where the members' class is one the transfer labels well on the stored shapes
+themselves (a leave-one-out at tune time: each class's IoU with every stored shape labeled
+by the others: lid 0.49, door 0.76, handle 0.0, tabletop 0.86), and the three extra cuts above
+(averaged onto the scan's own superpoints). 10k mIoU, seed 0 (this venv's main 54.2 / 44.7, Bottle 80.0,
+StorageFurniture 48.1, Table 34.4; not the 54.4 of before, cuts fresh): transfer at 0.3 on every
+superpoint 54.5, 0.6 51.5 (StorageFurniture 35.5: handles voted door); trust-gated 0.6 55.1
+(82.9 / 47.6 / 34.7), 0.8 54.8; the cuts alone 54.7; cuts + transfer at 0.3 53.7; cuts + gated 0.6
+(with the leave-one-out on each reference's own sample) 55.1 / 55.2 / 55.2 over seeds 0 1 2
+(mean 55.2, mAP50 44.7; Bottle 85.1, StorageFurniture 46.6, Table 33.7): -3.3 against canonical
+58.5, from -4.3 (target -3: not met). Dense scans bit for bit (the references are used on sparse scans
+only; canonical, no normals, z-up, rotated unchanged by construction, checked on Bottle's canonical
+test shapes). Cost: tune +1.4-1.6 s CPU for the leave-one-out (8 references, loaded machine; `partslip bench
+detect`, 16 StorageFurniture shapes, from the store 7.5 -> 10.3 s CPU, warm 6.0 -> 7.4);
+Propose on a 10k scan 0.65-1.35 -> 3.8-5.7 s CPU (four cuts, each with 16 alignments: the
+transfer's point votes could be computed once for all four cuts). Not kept: Propose on a sparse scan 4-5x dearer for +1.0, and tests/test_canonical.py's z-up kettle (5000 points, so sparse) fails with
+both on: labels right upright / z-up 0.805 / 0.805 off, 0.838 / 0.810 cuts alone, 0.854 / 0.810
+transfer alone, 0.887 / 0.811 both: the z-up frame is found 6 degrees off and the box-normalized
+transfer gains nothing there (orientation must be exact for it).
 """
 
 from __future__ import annotations
