@@ -157,6 +157,8 @@ def capture(args: argparse.Namespace) -> int:
     try:
         with tempfile.TemporaryDirectory() as tmp:
             for k, order in enumerate(orders):
+                if k < args.first_order:
+                    continue
                 state.update(order=k, stored=0, first=True)
                 if not args.scratch:  # from nothing does not depend on the store: skipped (an empty outcome)
                     scratch.update({i: annotator.Outcome() for i in ids})
@@ -358,12 +360,13 @@ def main(argv=None) -> int:
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--skip", type=int, default=0)
     c.add_argument("--limit", type=int, default=None)
+    c.add_argument("--first-order", type=int, default=0, help="capture only orders from this one on (the same shuffles as --orders N)")
     c.add_argument("--scratch", action="store_true", help="also label each shape from nothing (as simulate does)")
     c.add_argument("--out", required=True)
     r = sub.add_parser("replay", help="run annotate_regions again on captured sessions")
     r.add_argument("folder", help="a capture folder (its category folders) or one category's folder")
     r.add_argument("overrides", nargs="*", metavar="NAME=VALUE")
-    r.add_argument("--category", nargs="*", default=None)
+    r.add_argument("--category", nargs="*", default=None, help="(after the NAME=VALUE overrides)")
     r.add_argument("--orders", type=int, nargs="*", default=None)
     r.add_argument("--min-stored", type=int, default=1)
     r.add_argument("--max-stored", type=int, default=None)
