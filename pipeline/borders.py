@@ -47,21 +47,31 @@ affinity adds few (Oven at 0.05: 4.4% -> 4.5%), LEARNED_CREASE 0.15 against CREA
 ground truth, LEARNED_CREASE 0.15 / 0.05; hand): Oven 162 / 155 (hand 154, 55 instances),
 Refrigerator 160 / 164 (hand 168, 21), Table 594 / 627 (86), StorageFurniture with the store's model
 239 / 238 (39). So Oven's loss is the finer atoms, which Table needs: the crease stays.
-ODDS 10 -> 3 (s10h12s). Why Table lost with 8+ stored (by store size 4-7 6.52, 8-15
-8.21 clicks per instance): mostly which shapes come late (the 8+ rows' own from-nothing clicks 9.10
-against 8.05; Table_32052 and _23372 cost the same at every store size), and the border model's
-luck: Table_34617's 5-stored start state costs 115 clicks with its own store's model and 130-147
-with any of eight other stores' models (4-12 shapes). Replays of Table's 18 captured 4+ start
-states (the store's model and probabilities as simulate gives them): 1579 clicks;
-without the detector's probabilities 1589, hand borders 1718, no proposal 1627, the 7-stored model
-at 8+ 555 -> 549 and 475 -> 485: neither more shapes nor the probabilities make 8+ worse. The
-learned border counts too little: ODDS 30 1634, 10 1579, 3 1425 (4-7 stored 549 -> 493, 8+ 1030 ->
-932). `partslip simulate --orders 2` (clicks per instance with 4+ stored, 10 -> 3; from nothing
-unchanged: no store, hand borders): Table 7.82 -> 6.74 (216 instances), StorageFurniture 4.46 ->
-4.36 (147), Oven 3.07 -> 3.06 (88), Refrigerator 5.35 -> 5.81 (26; one shape, _11846 at 6 stored,
-22 -> 38), Bottle 2.73 -> 2.85 (26; _4403 at 12 stored 1 -> 5); mean of the five 4.69 -> 4.56.
-With 1-3 stored Oven 207 -> 216 and Refrigerator 146 -> 161 clicks (a model of few shapes is
-trusted more too).
+ODDS (how much the learned border counts). 10 -> 3 (s10h12s): Table's 8+ stored rows looked worse
+mostly because of which shapes come late, not the store; replays of Table's 18 captured 4+ start
+states by ODDS: 30 1634, 10 1579, 3 1425 clicks; `partslip simulate --orders 2`, clicks per
+instance with 4+ stored: Table 7.82 -> 6.74, StorageFurniture 4.46 -> 4.36, Oven 3.07 -> 3.06,
+Refrigerator 5.35 -> 5.81, Bottle 2.73 -> 2.85. ODDS 2, not kept (s11odds): replays (`python -m
+tests.replay`) of every 1+ stored start state of `partslip simulate --orders 2` (order 0: the file
+order, order 1: the first shuffle; StorageFurniture and Bottle their first 12 shapes), clicks:
+
+| ODDS | Bottle | Oven | Refrigerator | StorageFurniture | Table | all five |
+|---|---|---|---|---|---|---|
+| order 0: 10 / 5 / 3 / 2 | 32 / 32 / 32 / 32 | 213 / 215 / 231 / 225 | 143 / 139 / 151 / 143 | 207 / 185 / 181 / 181 | 978 / 911 / 861 / 853 | 1573 / 1482 / 1456 / 1434 |
+| order 1: 3 / 2 | 28 / 28 | 217 / 211 | 106 / 112 | 166 / 166 | 919 / 906 | 1436 / 1423 |
+
+With 4+ stored, clicks per instance over both orders, 3 -> 2: Bottle 3.06 -> 3.06, Oven 3.03 -> 3.00,
+Refrigerator 5.65 -> 5.77, StorageFurniture 4.25 -> 4.21, Table 6.81 -> 6.71; mean 4.56 -> 4.55.
+The real run disagrees where it was checked: `partslip simulate --category Oven --orders 2`, ODDS
+3 -> 2, total clicks 483 -> 502 (orders 250 -> 256, 233 -> 246), 4+ stored 3.03 -> 3.35 clicks per
+instance, 1-3 stored 3.69 -> 3.51: once one labeling differs, the stores differ, and the replays'
+1% is less than that spread. (Main's run equals the capture that the replays start from.)
+
+Not kept: ODDS by the shapes a model was fit on. By that count (1 / 2-3 / 4-7 / 8+) order 0 favours
+2 everywhere but at 2-3 (5: Oven 104 -> 91, one shape, _101924 93 -> 80); the best such schedule
+(2-3 at 5, else 2) gives order 0 1423, but order 1 1436 against ODDS 2's 1423 (Oven 2-3 stored
+26 at 2, 35 at 3, 38 at 5). Categories differ more than store sizes do (order 0: Oven is best at
+10, Refrigerator at 5, Table at 2): a weight from the model's held-out fit is untried.
 """
 
 from __future__ import annotations
@@ -264,7 +274,7 @@ def same_probability(text: str, scan: Scan, edges: np.ndarray) -> np.ndarray:
 
 
 COMBINE = "multiply"  # how the hand affinity and P(same) combine (combine)
-ODDS = 3.0  # P(same)'s odds are scaled by this: the fit is on about balanced edges (~0.5% of a scan's cross a border), and stored labels are noisy (10 -> 3 is measured in the module docstring)
+ODDS = 3.0  # P(same)'s odds are scaled by this: the fit is on about balanced edges (~0.5% of a scan's cross a border), and stored labels are noisy (10 -> 3, and 2 not kept, are measured in the module docstring)
 
 
 def combine(hand: np.ndarray, same: np.ndarray, how: str | None = None) -> np.ndarray:
