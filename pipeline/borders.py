@@ -71,7 +71,11 @@ Not kept: ODDS by the shapes a model was fit on. By that count (1 / 2-3 / 4-7 / 
 2 everywhere but at 2-3 (5: Oven 104 -> 91, one shape, _101924 93 -> 80); the best such schedule
 (2-3 at 5, else 2) gives order 0 1423, but order 1 1436 against ODDS 2's 1423 (Oven 2-3 stored
 26 at 2, 35 at 3, 38 at 5). Categories differ more than store sizes do (order 0: Oven is best at
-10, Refrigerator at 5, Table at 2): a weight from the model's held-out fit is untried.
+10, Refrigerator at 5, Table at 2), but not as the model's held-out fit does: leave-one-shape-out
+on the file order's 8-shape store (fit on 7, the held-out shape's sampled edges; 3 shapes each),
+edge AUC Oven 0.964, Refrigerator 0.975, Table 0.924, StorageFurniture 0.929, Bottle 0.870: the
+categories that want the border to count less are those it predicts best, so a weight that grows
+with held-out AUC would go the wrong way (a weight from it is untried in replays).
 """
 
 from __future__ import annotations
