@@ -126,7 +126,7 @@ def session_of(meta: dict, arrays, fresh: bool = False):
     if meta["proposal"]:
         raw = Segmentation(arrays["raw_sem"], arrays["raw_ins"], arrays["raw_part"], arrays["raw_score"], parts)
         shown = getattr(confidence, "shown", None)
-        seg = shown(raw, scene, meta) if shown is not None else confidence.sure_instances(raw)
+        seg = shown(raw, scene, meta) if shown is not None else confidence.sure_instances(raw, confidence.SURE)
         session.set_segmentation(seg)
     session.set_probabilities(arrays["probabilities"] if "probabilities" in arrays else None)
     session.set_borders(meta["borders"])
@@ -155,7 +155,7 @@ def traced(session, gt_sem, gt_ins, edges, target: float | None = None) -> list[
         if instance is not None and ious[0] < A.FRESH_BELOW:
             instance = None
         continued = instance is not None
-        signs = []
+        signs, sizes_after, prices = [], [], []
         while ious[-1] < target and len(ious) <= A.MAX_CLICKS:
             held = session.ins == instance if instance is not None else np.zeros(len(truth), bool)
             point = A.click_point(xyz, edges, truth ^ held)
@@ -164,11 +164,15 @@ def traced(session, gt_sem, gt_ins, edges, target: float | None = None) -> list[
             instance = got if got >= 0 else instance
             ious.append(A._iou(session.ins == instance, truth) if instance is not None else 0.0)
             signs.append("-" if neg else "+")
+            sizes_after.append(int((session.ins == instance).sum()) if instance is not None else 0)
+            seeds = session.seeds.get(instance) if instance is not None else None
+            prices.append(None if seeds is None or seeds.price is None else round(float(seeds.price), 5))
         if instance is not None:
             claimed.add(int(instance))
         rows.append({
             "g": int(g), "points": int(sizes[g]), "part": part, "start": round(start, 4), "held": held0,
             "continued": continued, "clicks": len(ious) - 1, "ious": [round(v, 3) for v in ious], "signs": "".join(signs),
+            "sizes": sizes_after, "prices": prices,
         })
     junk = 0
     for j in sorted(set(np.unique(session.ins[session.ins >= 0]).tolist()) - claimed):
@@ -224,6 +228,37 @@ def replay(folder: Path, min_stored: int, max_stored: int, scratch: bool, assign
     return {"total": total, "instances": inst, "results": results}
 
 
+def replay_odds(folder: Path, min_stored: int, max_stored: int, scratch: bool, assignments: list[str], dump: Path | None, only: str | None) -> None:
+    """`replay` on a tests.replay capture (its category folder): the sessions as tests.replay rebuilds them."""
+    from tests.replay import Replayer
+
+    _set(assignments)
+    rep = Replayer(folder)
+    metas = sorted((json.loads(p.read_text()) for p in (folder / "sessions").glob("*.json")), key=lambda m: (m["id"], m["order"]))
+    results = []
+    for meta in metas:
+        if not min_stored <= meta["stored"] <= max_stored or (only and only not in meta["name"]):
+            continue
+        session, (gt_sem, gt_ins), edges = rep.session(meta)
+        rows = traced(session, gt_sem, gt_ins, edges)
+        entry = {"state": meta["name"], "shape": meta["id"], "stored": meta["stored"], "rows": rows, "captured": meta["clicks"]}
+        if scratch:
+            from app.editing import EditSession
+
+            fresh = EditSession(session.scan, session.superpoints, parts=session.parts)
+            fresh.set_levels(session.levels)
+            entry["scratch"] = traced(fresh, gt_sem, gt_ins, edges)
+        entry["clicks"] = sum(r.get("clicks", 0) for r in rows) + rows[-1]["junk"]
+        results.append(entry)
+        print(f"{meta['name']}: {entry['clicks']} clicks (captured {meta['clicks']}) for {len(rows) - 1} instances", flush=True)
+    total = sum(e["clicks"] for e in results)
+    print(f"TOTAL {total} clicks, {sum(len(e['rows']) - 1 for e in results)} instances  {' '.join(assignments)}")
+    if scratch:
+        print(by_start(results))
+    if dump:
+        dump.write_text(json.dumps(results))
+
+
 def by_start(results: list[dict]) -> str:
     """Clicks per instance by the proposal's IoU at start, against the same instances from nothing."""
     lines = [f"{'start IoU':<12}{'inst':>6}{'clicks':>8}{'scratch':>9}{'per inst':>10}{'scratch':>9}"]
@@ -255,8 +290,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--dump", type=Path, default=None)
     p.add_argument("--only", default=None, help="only states whose name holds this")
     p.add_argument("set", nargs="*")
-    a = p.parse_args(argv)
-    replay(a.folder, a.min_stored, a.max_stored, a.scratch, a.set, a.dump, a.only)
+    a = p.parse_intermixed_args(argv)
+    (replay_odds if a.cmd == "odds" else replay)(a.folder, a.min_stored, a.max_stored, a.scratch, a.set, a.dump, a.only)
     return 0
 
 
