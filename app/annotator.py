@@ -25,7 +25,7 @@ where a user would see a copy to gain (measured, s8h12c): the labeled instance i
 0.84-0.87 cost more to finish than a fresh one, nor handles too small to match), and a remaining
 instance of the part looks alike (COPIES_LIKE: its size 0.7-1.4 times), is free for a copy
 (COPIES_FREE) and has no proposal the annotator would continue (COPIES_COVERED = FRESH_BELOW).
-From nothing (`/tmp/s8h12r/traj.py`, clicks with presses and junk removals): tuning set off 715
+From nothing (`traj.py`, clicks with presses and junk removals): tuning set off 715
 -> on 714 (10 presses), held-out 1110 -> 1083 (6.81 -> 6.64 a instance; 5 presses, the legs of
 Table_28164 / _32932 / _33457); with a store (4+ stored replays) 1075 -> 1081, every loss a
 press that found nothing. So COPIES stays off (an Undo press after a junk-heavy one lost the real copies

@@ -18,21 +18,21 @@ normals). Guards keep false copies out:
 - colour: a copy's mean colour is near the template's (COLOR_GAP). Of 128 candidate placements from
   ground-truth templates on the tuning shapes (Table 1-6, StorageFurniture 1-8, Oven_101808 and
   _101917), the guards without colour kept 25-33 with 14-16 of them junk; with COLOR_GAP 20 and
-  CONTEXT 0.45 they keep 17, 1 of them junk (`/tmp/s8h12r/feat.py`).
+  CONTEXT 0.45 they keep 17, 1 of them junk (`feat.py`).
 Measured (fused PartNet-Mobility scans, 50k points):
 - from ground-truth templates it finds real copies: Table_23372's legs (IoU 0.92 / 0.87 / 0.88)
   and its door's mirror (0.93), Table_26387's legs (0.95 / 0.94 / 0.94), mirrored doors
   (StorageFurniture_44781 0.91), Oven_101917's knobs (0.98 / 0.97 / 0.93); handles and most
   knobs (under ~100 points) are not found;
 - the simulated annotator (app.annotator.COPIES; the press counted as a click; clicks include
-  junk removals; `/tmp/s8h12r/traj.py`, a copy of /tmp/h12t/traj.py that counts them):
+  junk removals; `traj.py`, a copy of traj.py that counts them):
   from nothing, held-out set (Table 7, StorageFurniture 8, Refrigerator 4, Oven 4: 163 instances),
   COPIES off 1247 clicks (7.65 a instance) -> on 1190 (7.30): 23 presses; the legs of
   Table_26657 / _28164 / _32932 come as 3 copies at IoU 0.91-0.97 (-22 clicks each), but door
   copies at IoU 0.83 cost more to finish than a fresh door (StorageFurniture_45354 +5, _46120 +4).
   Tuning set (Table 1-6, StorageFurniture 1-8: 97 instances): off 754 (7.77) -> on 766 (7.90;
   earlier guards and pressing after every first instance: 785, 8.09). Store replays, 4+ stored
-  (`/tmp/s8h12r/rp.py`, /tmp/h12e/rp.py with settings reaching this module): Oven 154 -> 161,
+  (`rp.py`, rp.py with settings reaching this module): Oven 154 -> 161,
   StorageFurniture 252 -> 264 (267 with copies on unlabeled points only), Refrigerator 138 -> 141,
   Table 672 -> 652 (its legs), Bottle 46 -> 46; mean of the five per instance 5.88 -> 5.95.
   The annotator presses after a first instance that reached the target in 3+ clicks
@@ -41,7 +41,7 @@ Measured (fused PartNet-Mobility scans, 50k points):
   gains on legs (from nothing on the held-out set, and Table with a store) and loses on doors
   and drawers (Oven, StorageFurniture, Refrigerator with a store); the lead's call.
 - after walls/BAND (main 7aee14f; s8h12c; from nothing `traj.py $TUNE|$HELD COPIES=...`, store
-  `MIN_STORED=4 ... rp.py /tmp/h12p/cap_C hand COPIES=...`; total clicks, presses and junk
+  `MIN_STORED=4 ... rp.py CAP/C hand COPIES=...`; total clicks, presses and junk
   removals included): COPIES off: tuning 715 (97 instances), held-out 1110 (163); store Refrigerator
   112, Oven 142, StorageFurniture 180, Table 641 (1075). Pressing as before (COPIES=True alone):
   734, 1115; 115, 148, 201, 655 (1119). Most presses found nothing; a flat drawer front's press
@@ -53,7 +53,7 @@ Measured (fused PartNet-Mobility scans, 50k points):
   found nothing: knobs, handles, a door). `finish_copies` (REPEAT_SOLVE, off): on the
   StorageFurniture store replays with the old press rule 201 -> 198 (a drawer copy 0.55 -> 0.71,
   a door 0.87 -> 0.89), from nothing one door 0.85 -> 0.59; not measured further.
-- latency (`/tmp/s8h12r/lat.py`, loaded machine): 0.77-0.95 s CPU on a 50k fused scan,
+- latency (`lat.py`, loaded machine): 0.77-0.95 s CPU on a 50k fused scan,
   0.68-0.76 s on a 300k demo scan (the search subsamples to WORK points).
 Plain numpy and scipy's cKDTree: open3d's registration refines one pose at a time, and here
 hundreds of candidate poses are scored at once.
