@@ -81,7 +81,7 @@ class Preparation:
 
     def _run(self) -> None:
         from pipeline.apart import APART_ABOVE, cut_apart, prepare_superpoints
-        from pipeline.detectors.prototype import prepare_second_cut
+        from pipeline.superpoints import prepare_second_cut
         from pipeline.views import render_views
 
         try:

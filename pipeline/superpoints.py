@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import weakref
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Callable
 
@@ -166,7 +167,7 @@ _ESTIMATED: dict[str, bool] = {}  # normals_estimated's answers by the scan's po
 
 def scan_digest(scan: Scan) -> str:
     """SHA-1 of the scan's points, normals and colors (what its cut depends on), remembered per
-    scan object (scans are frozen): `normals_estimated` and the prototype's `second_cut` key
+    scan object (scans are frozen): `normals_estimated` and `second_cut` key
     their caches by it, and each Propose asked both, so a 50k-point scan was hashed twice."""
     known = _DIGESTS.get(scan)
     if known is None:
@@ -178,6 +179,35 @@ def scan_digest(scan: Scan) -> str:
 
 
 _DIGESTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # scan_digest's, while the scan lives
+
+
+SECOND_CUTS = 4  # scans whose second cut is remembered
+_SECOND: OrderedDict[str, Superpoints] = OrderedDict()
+
+
+def second_cut(scan: Scan, cut_with=None) -> Superpoints:
+    """The scan cut with its normals at full weight (as the prototype's training variant without
+    normals; it labels a scan with estimated normals on this cut too: `SECOND_CUT_SHARE`).
+    Remembered per scan (SECOND_CUTS). `cut_with`: as compute_superpoints' (the preparation cuts a
+    large scan in the cut worker)."""
+    digest = scan_digest(scan)
+    sp = _SECOND.get(digest)
+    if sp is None:
+        sp = _SECOND[digest] = compute_superpoints(scan, estimated_normal_weight=1.0, cut_with=cut_with)
+        while len(_SECOND) > SECOND_CUTS:
+            with contextlib.suppress(KeyError):  # another thread's Propose may have evicted it first
+                _SECOND.popitem(last=False)
+    return sp
+
+
+def prepare_second_cut(scan: Scan, cut_with=None) -> bool:
+    """Make the scan's `second_cut` now when its normals were estimated (the preparation's thread,
+    after its superpoints: the first Propose on such a scan cost 1.2 s more for it), so Propose
+    finds it remembered. Whether it did."""
+    if not normals_estimated(scan):
+        return False
+    second_cut(scan, cut_with)
+    return True
 
 
 def edge_weights(xyz: np.ndarray, features: np.ndarray, edges: np.ndarray) -> np.ndarray:

@@ -123,15 +123,15 @@ def test_one_digest_serves_the_estimated_normals_answer_and_the_second_cut():
 
 def test_the_preparation_makes_the_second_cut_of_a_scan_without_normals(monkeypatch):
     """So the first Propose finds it remembered; a scan with a file's normals gets none."""
-    import pipeline.detectors.prototype as P
+    import pipeline.superpoints as S
     from pipeline.preparation import Preparation
 
     xyz, normal = lumpy_sphere(points=3000, seed=3)
     given, loaded = make_scan(xyz, normal=normal), make_scan(xyz)
-    P._SECOND.clear()
+    S._SECOND.clear()
     for scan in (given, loaded):
         assert Preparation(scan, views=False).wait(60)
-    assert list(P._SECOND) == [scan_digest(loaded)]
-    assert same(P._SECOND[scan_digest(loaded)], compute_superpoints(loaded, estimated_normal_weight=1.0))
-    monkeypatch.setattr(P, "compute_superpoints", lambda *a, **k: (_ for _ in ()).throw(AssertionError("cut again")))
-    assert P.second_cut(loaded) is P._SECOND[scan_digest(loaded)]
+    assert list(S._SECOND) == [scan_digest(loaded)]
+    assert same(S._SECOND[scan_digest(loaded)], compute_superpoints(loaded, estimated_normal_weight=1.0))
+    monkeypatch.setattr(S, "compute_superpoints", lambda *a, **k: (_ for _ in ()).throw(AssertionError("cut again")))
+    assert S.second_cut(loaded) is S._SECOND[scan_digest(loaded)]

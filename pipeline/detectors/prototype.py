@@ -38,7 +38,7 @@ from pipeline.features import Moments, features, hull_points, moments
 from pipeline.instances import LEAST, contact, edge_features, edge_samples, group, instance_targets, smallest_instances, typical_sizes
 from pipeline.segmentation import Segmentation
 from pipeline.transfer import shape_references
-from pipeline.superpoints import Superpoints, compute_superpoints, is_sparse, majority, normals_estimated, scan_digest
+from pipeline.superpoints import Superpoints, compute_superpoints, is_sparse, majority, normals_estimated, second_cut
 
 if TYPE_CHECKING:
     from pipeline.scan import Scan
@@ -391,10 +391,8 @@ CONTACT_LEAST = 0.0
 # 55.1 (seeds 0 1 2: 55.1 / 55.3 / 54.8), 0.8 55.4, 1 55.6 (seeds 1 2: see the docstring of
 # pipeline.features); the full-weight cut's superpoints taking 0.35 of the coarser cut's labels
 # instead 54.7; the mirrored scan's labels also averaged in (0.5) 54.7. The cut at full weight is
-# kept per scan (SECOND_CUTS), so a Propose after the first costs the labeling alone.
+# kept per scan (`pipeline.superpoints.second_cut`), so a Propose after the first costs the labeling alone.
 SECOND_CUT_SHARE = 1.0
-SECOND_CUTS = 4  # scans whose second cut is remembered
-_SECOND: OrderedDict[str, Superpoints] = OrderedDict()
 
 
 def probabilities(prompt: Prompt, scan: Scan, sp: Superpoints, m: Moments, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -437,29 +435,6 @@ def for_scan(prompt: Prompt, scan: Scan) -> Prompt:
     if prompt.meta.get(f"{SPARSE_PREFIX}gbm"):
         meta["gbm"] = prompt.meta[f"{SPARSE_PREFIX}gbm"]
     return Prompt(tensors=tensors, meta=meta)
-
-
-def second_cut(scan: Scan, cut_with=None) -> Superpoints:
-    """The scan cut with its normals at full weight (as the training variant without normals).
-    `cut_with`: as compute_superpoints' (the preparation's cuts a large scan in the cut worker)."""
-    digest = scan_digest(scan)
-    sp = _SECOND.get(digest)
-    if sp is None:
-        sp = _SECOND[digest] = compute_superpoints(scan, estimated_normal_weight=1.0, cut_with=cut_with)
-        while len(_SECOND) > SECOND_CUTS:
-            with contextlib.suppress(KeyError):  # another thread's Propose may have evicted it first
-                _SECOND.popitem(last=False)
-    return sp
-
-
-def prepare_second_cut(scan: Scan, cut_with=None) -> bool:
-    """Make the scan's `second_cut` now when its normals were estimated (the preparation's thread,
-    after its superpoints: the first Propose on such a scan cost 1.2 s more for it), so Propose
-    finds it remembered. Whether it did."""
-    if SECOND_CUT_SHARE <= 0 or not normals_estimated(scan):
-        return False
-    second_cut(scan, cut_with)
-    return True
 
 
 def second_cut_probabilities(prompt: Prompt, scan: Scan, m: Moments, rot: np.ndarray) -> np.ndarray:
