@@ -101,9 +101,6 @@ SHAPE_SAME = 2_000  # ... and as many inside one instance, at least this many
 ROUNDS = 60  # boosting rounds (150 rounds of 31 leaves: best reachable IoU on Table 0.813 against 0.801 at 50 x 15, at 3x the predict time)
 META_KEY = "borders"  # prompt.meta[META_KEY]: the model's text
 MIN_SHAPES = 1  # stored shapes needed before a border model is learned
-CONFIRMED_ONLY = False  # True: learn only from edges between points the user confirmed. Off: the confirmed
-# points of a pushed shape are mostly its labeled parts, so that kept no part-to-unlabeled border (a drawer
-# and its frame); simulated StorageFurniture stores held 21-48% confirmed points, 12-41% labeled
 LEARN = True  # False: prompts carry no border model (region clicks keep the hand-made affinity)
 _CACHE: OrderedDict = OrderedDict()  # per stored shape (by content): its sampled edge rows
 CACHE_SHAPES = 64
@@ -177,15 +174,16 @@ def edge_labels(sem: np.ndarray, ins: np.ndarray, edges: np.ndarray) -> np.ndarr
 def shape_rows(shape: Scan, edges: np.ndarray | None = None, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """A labeled shape's (features, labels) on a sample of its edges: its crossing edges (at most
     SHAPE_CROSS) and as many others (at least SHAPE_SAME), about balanced, so P(same) is not
-    swamped by the ~99.5% of edges inside instances. Every edge counts, confirmed or not
-    (CONFIRMED_ONLY): a pushed shape is labeled as its user left it."""
+    swamped by the ~99.5% of edges inside instances. Every edge counts, confirmed or not: a pushed
+    shape is labeled as its user left it, and learning only from edges between confirmed points
+    (measured, not kept) kept no part-to-unlabeled border (a drawer and its frame), since a pushed
+    shape's confirmed points are mostly its labeled parts (simulated StorageFurniture stores held
+    21-48% confirmed points, 12-41% labeled)."""
     edges = (kept_edges(shape) if edges is None else edges)
     edges = knn_edges(shape.xyz, KNN) if edges is None else edges
     y = edge_labels(shape.sem, shape.ins, edges)
-    confirmed = getattr(shape, "confirmed", None) if CONFIRMED_ONLY else None
-    ok = np.ones(len(edges), bool) if confirmed is None else (confirmed[edges[:, 0]] & confirmed[edges[:, 1]])
     rng = np.random.default_rng(seed)
-    cross, same = np.flatnonzero(ok & (y == 1)), np.flatnonzero(ok & (y == 0))
+    cross, same = np.flatnonzero(y == 1), np.flatnonzero(y == 0)
     cross = rng.permutation(cross)[:SHAPE_CROSS]
     same = rng.permutation(same)[: max(len(cross), SHAPE_SAME)]
     pick = np.sort(np.r_[cross, same])
@@ -277,19 +275,13 @@ def same_probability(text: str, scan: Scan, edges: np.ndarray) -> np.ndarray:
     return 1.0 - p_cross
 
 
-COMBINE = "multiply"  # how the hand affinity and P(same) combine (combine)
 ODDS = 3.0  # P(same)'s odds are scaled by this: the fit is on about balanced edges (~0.5% of a scan's cross a border), and stored labels are noisy (10 -> 3, and 2 not kept, are measured in the module docstring)
 
 
-def combine(hand: np.ndarray, same: np.ndarray, how: str | None = None) -> np.ndarray:
-    """The affinity a region click uses from the hand affinity and P(same instance)."""
-    how = how or COMBINE
-    same = ODDS * same / (ODDS * same + 1.0 - same)
-    if how == "replace":
-        return same
-    if how == "min":
-        return np.minimum(hand, same)
-    return hand * same
+def combine(hand: np.ndarray, same: np.ndarray) -> np.ndarray:
+    """The affinity a region click uses: the hand affinity times P(same instance), its odds
+    scaled by ODDS."""
+    return hand * (ODDS * same / (ODDS * same + 1.0 - same))
 
 
 def prompt_meta(shapes: Sequence[Scan], seed: int = 0) -> dict:
