@@ -14,6 +14,14 @@ Bottle alone), so `--orders N` labels the category again in N-1 more seeded rand
 into an empty store, and prints the clicks averaged by store size: what a user can expect from
 their k-th shape, whichever shapes they happen to label first. The JSON result and the printed
 tables are built in app.commands.simulate_report.
+
+An order's rows do not depend on what ran before it in the process (the shared `scenes` and
+`scratch`, the detectors' caches): the file order and the first shuffle are orders 0 and 1 of
+`--orders 2` and orders 1 and 2 of `--pick active --orders 3`, and gave the same rows, field for
+field (lightgbm 4.7.0, numpy 2.4.6, scipy 1.17.1): Refrigerator (all 9 shapes) 167 and 141
+clicks, Oven `--limit 5` 154 and 171, Table `--limit 5` 392 and 411; the same command run twice
+wrote byte-identical JSON. Last session's 168 and 144 on Refrigerator came from another machine
+and other package versions: compare totals only from one machine and one install.
 """
 
 from __future__ import annotations
