@@ -31,7 +31,7 @@ from pathlib import Path
 
 CATEGORIES = ("StorageFurniture", "Bottle", "Table", "Oven", "Refrigerator")
 STREAMS = (("StorageFurniture",), ("Table",), ("Bottle", "Refrigerator"), ("Oven",))  # about equal CPU time each
-BUCKETS = ((0, 0), (1, 1), (2, 3), (4, 7), (8, 15), (16, 10**9))
+COLUMNS = (0, 1, 2, 4, 8, 16)  # by_store_size buckets 0, 1, 2-3, 4-7, 8-15, and 16 or more together
 CAP = 20  # app.annotator's clicks per instance at most
 TUNED = 8  # the first files of each category, which earlier rounds tuned on
 
@@ -79,6 +79,8 @@ def _load(folder: Path) -> dict[str, dict]:
 
 def category_numbers(result: dict) -> dict:
     """Issue 12's and 13's numbers of one category's `simulate --pick active --orders 5` JSON."""
+    from app.commands.simulate_report import bucket_start
+
     rows = result["shapes"]
     rest = [r for r in rows if r["order"] >= 1]
     file_ids = [r["id"] for r in rows if r["order"] == 1]
@@ -106,7 +108,7 @@ def category_numbers(result: dict) -> dict:
         "capped": mean([float(v >= CAP) for r in four for v in r["instance_clicks"]]),
         "untuned": per_instance([r for r in four if r["id"] not in tuned]),
         "untuned_labelings": sum(1 for r in four if r["id"] not in tuned),
-        "buckets": [per_instance([r for r in rest if lo <= r["stored"] <= hi]) for lo, hi in BUCKETS],
+        "buckets": [per_instance([r for r in rest if min(bucket_start(r["stored"]), COLUMNS[-1]) == lo]) for lo in COLUMNS],
         "totals": totals,
         "bound": sum(cheapest.values()),
     }
@@ -136,11 +138,11 @@ def report(folder: Path, before: Path | None) -> None:
         was = f"{sum(n['four'] for n in old.values()) / len(old):.2f} -> " if len(old) == len(CATEGORIES) else ""
         print(f"| **mean** | {was}**{mean:.2f}** (target <= 3.5) | | | {nothing:.2f} (target <= 8) | | |")
     print()
-    print("| category | " + " | ".join("16+" if hi > 10**8 else (f"{lo}" if lo == hi else f"{lo}-{hi}") for lo, hi in BUCKETS) + " |")
-    print("|---|" + "---|" * len(BUCKETS))
+    print("| category | " + " | ".join(f"{lo}+" if lo == COLUMNS[-1] else (f"{lo}" if lo < 2 else f"{lo}-{2 * lo - 1}") for lo in COLUMNS) + " |")
+    print("|---|" + "---|" * len(COLUMNS))
     for c, n in now.items():
         cells = [_f(v) + (f" ({_f(o)})" if o is not None and _f(o) != _f(v) else "")
-                 for v, o in zip(n["buckets"], old[c]["buckets"] if c in old else [None] * len(BUCKETS))]
+                 for v, o in zip(n["buckets"], old[c]["buckets"] if c in old else [None] * len(COLUMNS))]
         print(f"| {c} | " + " | ".join(cells) + " |")
     print()
     print("| category | active | file order | random orders | random mean | active against random mean | bound | bound against random mean |")

@@ -38,7 +38,6 @@ from pathlib import Path
 import numpy as np
 
 MODULES = ("pipeline.region", "pipeline.region_graph", "pipeline.click_rules", "pipeline.borders", "app.editing", "app.annotator")
-BUCKETS = ((0, 0), (1, 1), (2, 3), (4, 7), (8, 15), (16, 10**9))
 VARIANT_KEYS = ("border_context", "border_spacing", "border_v", "border_per_u")
 
 
@@ -276,10 +275,11 @@ class Replayer:
 
 
 def bucket_of(stored: int) -> str:
-    for lo, hi in BUCKETS:
-        if lo <= stored <= hi:
-            return str(lo) if lo == hi else (f"{lo}+" if hi > 10**8 else f"{lo}-{hi}")
-    return "?"
+    """The name of `stored`'s by_store_size bucket (0, 1, 2-3, 4-7, ...; 16 or more: "16+")."""
+    from app.commands.simulate_report import bucket_start
+
+    lo = min(bucket_start(stored), 16)
+    return str(lo) if lo < 2 else (f"{lo}+" if lo == 16 else f"{lo}-{2 * lo - 1}")
 
 
 def replay(args: argparse.Namespace) -> int:

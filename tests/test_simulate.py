@@ -150,3 +150,14 @@ def test_trend_is_the_within_shape_slope_per_doubling_of_the_store():
     assert t["labelings"] == 6 and t["shapes"] == 2
     # each shape seen at one store size only (one order): no within-shape slope
     assert trend([{"id": "a", "stored": 1, "clicks": 3, "scratch_clicks": 5}, {"id": "b", "stored": 2, "clicks": 1, "scratch_clicks": 5}]) is None
+
+
+def test_store_size_buckets_double_and_name_their_range():
+    from app.commands.simulate_report import bucket_start, by_store_size
+
+    assert [bucket_start(k) for k in (0, 1, 2, 3, 4, 7, 8, 15, 16, 31, 32)] == [0, 1, 2, 2, 4, 4, 8, 8, 16, 16, 32]
+    rows = [{"stored": k, "clicks": 10 - k, "scratch_clicks": 10, "start_miou": 0.0} for k in range(13)]
+    buckets = by_store_size(rows)
+    assert [b["stored"] for b in buckets] == ["0", "1", "2-3", "4-7", "8-12"]  # the last one ends at the largest store
+    assert [b["labelings"] for b in buckets] == [1, 1, 2, 4, 5]
+    assert buckets[3]["clicks"] == pytest.approx(10 - 5.5)

@@ -91,12 +91,12 @@ def instance_buckets(rows: list[dict]) -> list[dict]:
     """Per store-size bucket (as `by_store_size`): clicks per part instance (total clicks / total
     instances), mean NoC@80/85/90 over instances and mean IoU after one click; with the store's
     proposal and from nothing."""
-    from app.commands.simulate_report import by_store_size
+    from app.commands.simulate_report import bucket_start, by_store_size
 
     out = []
     for bucket in by_store_size(rows):
-        lo, _, hi = bucket["stored"].partition("-")
-        got = [r for r in rows if int(lo) <= r["stored"] <= int(hi or lo)]
+        lo = int(bucket["stored"].partition("-")[0])
+        got = [r for r in rows if bucket_start(r["stored"]) == lo]
         inst = sum(r["instances"] for r in got)
         row = {"stored": bucket["stored"], "labelings": len(got), "instances": inst}
         for prefix in ("", "scratch_"):

@@ -58,17 +58,21 @@ def print_tables(result: dict, rows: list[dict]) -> None:
         print_instance_buckets(result["per_instance"])
 
 
+def bucket_start(stored: int) -> int:
+    """The smallest store size of `by_store_size`'s bucket holding `stored`: 0, 1, 2, 4, 8, ..."""
+    return stored if stored < 2 else 1 << (stored.bit_length() - 1)
+
+
 def by_store_size(rows: list[dict]) -> list[dict]:
     """Mean clicks of the shapes labeled with k shapes already in the store, k = 0, 1, 2-3, 4-7, ...
 
     Buckets double in width so each holds enough labelings to average out which shapes they were.
     "saved" is 1 - clicks / from-nothing clicks over the bucket's shapes."""
     out = []
-    lo = 0
     top = max(r["stored"] for r in rows)
-    while lo <= top:
+    for lo in sorted({bucket_start(r["stored"]) for r in rows}):
         hi = min(2 * lo - 1, top) if lo > 1 else lo
-        got = [r for r in rows if lo <= r["stored"] <= hi]
+        got = [r for r in rows if bucket_start(r["stored"]) == lo]
         clicks = statistics.mean(r["clicks"] for r in got)
         scratch = statistics.mean(r["scratch_clicks"] for r in got)
         out.append(
@@ -81,7 +85,6 @@ def by_store_size(rows: list[dict]) -> list[dict]:
                 "start_miou": round(statistics.mean(r["start_miou"] for r in got), 4),
             }
         )
-        lo = hi + 1
     return out
 
 
