@@ -1,6 +1,7 @@
 """The prototype's ensemble: k nearest neighbours and gradient boosting (LightGBM) beside its MLP
 on the same superpoint descriptors, label transfer from the stored shapes while few are stored
-(`pipeline.transfer`), and a size prior on instance scores (issue 11, items 3-4). Every choice
+and, past that, on sparse scans where it is trusted (`pipeline.transfer`), and a size prior on
+instance scores (issue 11, items 3-4). Every choice
 below was measured on the dev split; the numbers sit beside its constant.
 
 Each member gives class probabilities (S, 1 + parts); the prototype averages the members it has.
@@ -81,6 +82,11 @@ MEMBERS = (1.0, 1.0, 1.0)
 # smoothing 1) 0.5 and 1.0 were worse than 0 at K=4 and K=8 (K=8: 51.9 -> 50.7 -> 45.2 mIoU).
 TRANSFER = 0.3
 TRANSFER_SHAPES = 2
+# Past TRANSFER_SHAPES, scans under superpoints.DENSE_POINTS points still take the transfer from
+# up to SPARSE_TRANSFER_SHAPES stored shapes, at SPARSE_TRANSFER times the trust of the class the
+# members pick (`trusted_share`; pipeline/features.py has the 10k measurements, s11k10 / s12k10).
+SPARSE_TRANSFER = 0.6
+SPARSE_TRANSFER_SHAPES = 8  # stored shapes kept as references for sparse scans (each costs 2 alignments a proposal)
 
 # The transfer's share on a scan shrinks with AGREEMENT_POWER of its agreement with the descriptor
 # members there (the size-weighted share of superpoints where both pick the same class): a stored
@@ -110,17 +116,58 @@ def members(t: dict[str, np.ndarray], meta: dict, mlp: np.ndarray, x: np.ndarray
 
 
 def blend(t: dict[str, np.ndarray], probs: np.ndarray, xyz: np.ndarray, hull: np.ndarray, sp) -> np.ndarray:
-    """`probs` averaged with the label transfer's votes (weight TRANSFER) when the prompt has
-    references; xyz and hull already in the stored shapes' frame."""
-    from pipeline.transfer import from_tensors, transfer
+    """`probs` averaged with the label transfer's votes when the prompt has references: weight
+    TRANSFER while the store held at most TRANSFER_SHAPES shapes, and past that on sparse scans
+    only, per superpoint (`trusted_share`); xyz and hull already in the stored shapes' frame."""
+    from pipeline.superpoints import is_sparse
+    from pipeline.transfer import from_tensors
 
     refs = from_tensors(t)
-    if refs is None or TRANSFER <= 0 or len(refs.start) - 1 > TRANSFER_SHAPES:
+    if refs is None:
         return probs
-    votes = transfer(refs, xyz, hull, sp.labels, sp.count, probs.shape[1]).votes
+    few = "transfer_sparse" not in t and len(refs.start) - 1 <= TRANSFER_SHAPES
+    if (TRANSFER <= 0) if few else (SPARSE_TRANSFER <= 0 or not is_sparse(len(sp.labels)) or "transfer_trust" not in t):
+        return probs
+    votes = _votes(refs, xyz, hull, sp, probs.shape[1])
     known = votes.sum(axis=1, keepdims=True) > 0
-    share = transfer_share(probs, votes, known[:, 0], np.bincount(sp.labels, minlength=sp.count))
+    size = np.bincount(sp.labels, minlength=sp.count)
+    if few:
+        share = transfer_share(probs, votes, known[:, 0], size)
+    else:
+        share = trusted_share(probs, votes, known[:, 0], size, t["transfer_trust"])[:, None]
     return np.where(known, (1 - share) * probs + share * votes, probs)
+
+
+_VOTES: dict[str, np.ndarray] = {}  # the last scans' transfer votes, by content
+
+
+def _votes(refs, xyz: np.ndarray, hull: np.ndarray, sp, classes: int) -> np.ndarray:
+    """The transfer's votes (`pipeline.transfer.transfer`), remembered for the last two inputs: a
+    sparse scan is labeled by both models (`prototype.for_scan`), each blending the same votes,
+    and their 16 alignments are most of what its proposal costs."""
+    from pipeline.transfer import transfer
+
+    h = hashlib.sha1()
+    for a in (refs.xyz, refs.cls, refs.start, np.ascontiguousarray(xyz), np.ascontiguousarray(hull), sp.labels):
+        h.update(np.ascontiguousarray(a).tobytes())
+    key = f"{h.hexdigest()}:{sp.count}:{classes}"
+    votes = _VOTES.get(key)
+    if votes is None:
+        votes = transfer(refs, xyz, hull, sp.labels, sp.count, classes).votes
+        while len(_VOTES) >= 2:
+            _VOTES.pop(next(iter(_VOTES)), None)
+        _VOTES[key] = votes
+    return votes
+
+
+def trusted_share(probs: np.ndarray, votes: np.ndarray, known: np.ndarray, size: np.ndarray, trust: np.ndarray) -> np.ndarray:
+    """(S,) the transfer's share per superpoint on a sparse scan: SPARSE_TRANSFER times the trust
+    of the class the members pick there (`pipeline.transfer.leave_one_out`) against the members'
+    1 - SPARSE_TRANSFER, weighed by the agreement as in `transfer_share`."""
+    same = (votes.argmax(axis=1) == probs.argmax(axis=1)) | ~known
+    agreement = float(size @ same) / max(float(size.sum()), 1e-12)
+    w = SPARSE_TRANSFER * np.asarray(trust, np.float64)[probs.argmax(axis=1)] * agreement**AGREEMENT_POWER
+    return w / np.maximum((1 - SPARSE_TRANSFER) + w, 1e-12)
 
 
 def transfer_share(probs: np.ndarray, votes: np.ndarray, known: np.ndarray, size: np.ndarray) -> float:

@@ -81,6 +81,15 @@ def shape_references(shapes: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray |
     return as_tensors(references(rows, seed))
 
 
+def sparse_references(shapes: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]], classes: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """`shape_references` for sparse scans only (a store past the few-shot sizes,
+    pipeline.ensemble.SPARSE_TRANSFER): also each class's `leave_one_out` trust, and the flag
+    that keeps them off dense scans."""
+    t = shape_references(shapes, seed)
+    trust = leave_one_out(from_tensors(t), classes)
+    return {**t, "transfer_sparse": np.ones(1, np.int8), "transfer_trust": trust.astype(np.float32)}
+
+
 def as_tensors(refs: References) -> dict[str, np.ndarray]:
     return {"transfer_xyz": refs.xyz, "transfer_cls": refs.cls, "transfer_key": refs.key, "transfer_start": refs.start}
 
@@ -156,3 +165,31 @@ def transfer(refs: References, xyz: np.ndarray, hull: np.ndarray, labels: np.nda
     per /= np.maximum(per.sum(axis=1, keepdims=True), 1e-12)
     return Transfer(per, pts, np.stack(near), w)
 
+
+LOO_POINTS = 512  # points of each stored shape's reference that the others label in `leave_one_out`
+
+
+def leave_one_out(refs: References, classes: int) -> np.ndarray:
+    """(classes,) how well the transfer labels each class on the stored shapes themselves: each
+    shape's reference, cut to LOO_POINTS seeded random points (a reference keeps its points in the
+    scan's order, which may run part by part or view by view, so not its first ones; fewer points
+    make the tune's 8 x 7 alignments cheap), labeled by the others' cut references (no mirror),
+    the IoU of each class over all of them (0 for a class never seen; points of class -1 teach
+    and count nothing)."""
+    inter, union = np.zeros(classes), np.zeros(classes)
+    shapes = len(refs.start) - 1
+    if shapes < 2:
+        return inter
+    picks = [int(refs.start[i]) + np.sort(np.random.default_rng(i).permutation(int(refs.start[i + 1] - refs.start[i]))[:LOO_POINTS]) for i in range(shapes)]
+    for i in range(shapes):
+        keep = np.concatenate([p for j, p in enumerate(picks) if j != i])
+        start = np.r_[0, np.cumsum([len(p) for j, p in enumerate(picks) if j != i])].astype(np.int64)
+        others = References(refs.xyz[keep], refs.cls[keep], refs.key[keep], start)
+        q = refs.xyz[picks[i]].astype(np.float64)
+        votes = transfer(others, q, q, np.arange(len(q)), len(q), classes, mirror=False).votes
+        pred, truth = votes.argmax(axis=1), refs.cls[picks[i]]
+        ok = truth >= 0
+        for c in range(classes):
+            inter[c] += np.sum(ok & (pred == c) & (truth == c))
+            union[c] += np.sum(ok & ((pred == c) | (truth == c)))
+    return inter / np.maximum(union, 1)

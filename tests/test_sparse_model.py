@@ -18,7 +18,7 @@ def tuned():
 
     train = [generate("Kettle", seed=0, points=DENSE_POINTS)]
     parts = list(train[0].parts)
-    plain = P.PrototypeDetector(epochs=30).tune(train, parts)
+    plain = P.PrototypeDetector(epochs=30, sparse=0).tune(train, parts)
     both = P.PrototypeDetector(epochs=30, sparse=1).tune(train, parts)
     return plain, both, generate("Kettle", seed=5, points=DENSE_POINTS), parts
 
@@ -30,7 +30,7 @@ def test_the_first_model_is_the_same_with_a_sparse_model_beside_it(tuned):
     assert {"sparse_w0", "sparse_mean", "sparse_knn_x"} <= set(extra)
     for k, v in plain.tensors.items():
         assert v.dtype == both.tensors[k].dtype and v.tobytes() == both.tensors[k].tobytes(), k
-    assert both.meta["gbm"] == plain.meta["gbm"] and both.meta["sparse_gbm"] != plain.meta["gbm"]
+    assert both.meta["gbm"] == plain.meta["gbm"] and not any(k.startswith(P.SPARSE_PREFIX) for k in both.meta)  # one LightGBM
     assert not np.array_equal(both.tensors["sparse_w0"], both.tensors["w0"])
 
 
@@ -47,7 +47,8 @@ def test_a_sparse_scan_is_labeled_with_the_sparse_model_too(tuned):
     sparse = scan.subset(np.sort(np.random.default_rng(0).choice(scan.n, 10_000, replace=False)))
     assert P.for_scan(plain, sparse) is plain  # no sparse model: the first alone
     view = P.for_scan(both, sparse)
-    assert view is not both and view.tensors["w0"] is both.tensors["sparse_w0"] and view.meta["gbm"] == both.meta["sparse_gbm"]
+    assert view is not both and view.tensors["w0"] is both.tensors["sparse_w0"] and view.tensors["knn_x"] is both.tensors["sparse_knn_x"]
+    assert view.meta["gbm"] == both.meta["gbm"]  # the first model's LightGBM labels sparse scans too
     assert view.tensors["orient_x"] is both.tensors["orient_x"]  # orientation stays the first model's
     sp = compute_superpoints(sparse)
     alone = P.predict(plain, sparse, sp, parts)
@@ -57,4 +58,4 @@ def test_a_sparse_scan_is_labeled_with_the_sparse_model_too(tuned):
 
 
 def test_the_option_is_read_from_the_spec():
-    assert load_detector("prototype:sparse=1").sparse == 1 and load_detector("prototype").sparse == 0
+    assert load_detector("prototype:sparse=0").sparse == 0 and load_detector("prototype").sparse == 1  # on by default

@@ -80,7 +80,8 @@ def test_the_ensemble_proposes_a_held_out_chair():
     prompt = PrototypeDetector(epochs=150).tune(train, train[0].parts)
     assert "knn_x" in prompt.tensors and prompt.meta.get("gbm") and "transfer_xyz" in prompt.tensors  # 2 shapes: transfer too
     many = PrototypeDetector(epochs=20).tune(train + [generate("Chair", seed=s, points=2000) for s in (2, 3)], train[0].parts)
-    assert "transfer_xyz" not in many.tensors and "knn_x" in many.tensors
+    assert "knn_x" in many.tensors  # past TRANSFER_SHAPES the references are for sparse scans only
+    assert "transfer_xyz" not in many.tensors or "transfer_sparse" in many.tensors
     sp = compute_superpoints(test)
     pred, conf, _ = predict(prompt, test, sp, test.parts)
     hit = (pred[sp.labels] == test.sem)[test.sem >= 0].mean()

@@ -33,11 +33,12 @@ from scipy.sparse.csgraph import connected_components
 from pipeline.detections import Detections
 from pipeline.detectors.base import Progress, Prompt
 from pipeline.errors import DetectorError
+from pipeline import ensemble
 from pipeline.ensemble import TRANSFER_SHAPES, blend, fit_gbm, fit_knn, members, size_prior
 from pipeline.features import Moments, features, hull_points, moments
 from pipeline.instances import LEAST, contact, edge_features, edge_samples, group, instance_targets, smallest_instances, typical_sizes
 from pipeline.segmentation import Segmentation
-from pipeline.transfer import shape_references
+from pipeline.transfer import shape_references, sparse_references
 from pipeline.superpoints import Superpoints, compute_superpoints, is_sparse, majority, normals_estimated, second_cut
 
 if TYPE_CHECKING:
@@ -414,11 +415,20 @@ SPARSE_PREFIX = "sparse_"  # the sparse model's tensors in the prompt (and its L
 # 55.2 / 54.4 averaged (mean 55.0, +0.7, -3.5; 2 more 10k cuts per stored shape at each cold
 # tune); four more 54.0 alone, 54.7 averaged; its MLP alone (no kNN, no LightGBM) averaged 53.1.
 # Cost (`partslip bench detect`, 16 StorageFurniture shapes, loaded machine, CPU): cold tune from
-# the store 8.2 s -> 12.9 s, warm 5.9 s -> 9.8 s (its MLP, kNN and LightGBM fits). Off by default:
-# the gain is within the one-seed noise and the cost takes the tune over its 10 s target. The
+# the store 8.2 s -> 12.9 s, warm 5.9 s -> 9.8 s (its MLP, kNN and LightGBM fits). It was off
+# then: the gain was within the one-seed noise and the cost took the tune over its 10 s target. The
 # superpoint oracle is not what is lost at 10k (Bottle lid 99.6 -> 99.3, StorageFurniture 84.3 ->
 # 82.2 official mIoU, seed 0), the labeling is: 87.8 -> 80.9 and 53.5 -> 47.7.
+# On by default since s12k10: with the sparse label transfer (pipeline.ensemble.SPARSE_TRANSFER)
+# the two add up, 10k 55.9 over seeds 0 1 2 (-2.6 against canonical; pipeline/features.py has
+# the table), and an MLP of SPARSE_EPOCHS epochs beside the first model's LightGBM keeps that for
+# less: `partslip bench detect` (16 StorageFurniture shapes, quiet machine) cold tune from the
+# store 6.7 s -> 9.1 s, warm 4.6 s -> 6.7 s (the sparse MLP, the transfer's references and their
+# leave-one-out trust); a prepared 50k scan's proposal 0.10 s either way; the prototype's labeling
+# of a 10k-point scan (8 references, each and its mirror aligned once: `ensemble._votes`) 0.4 s ->
+# 0.9-1.1 s CPU, under a 50k scan's 1.2-1.4 s.
 SPARSE_SHARE = 0.5
+SPARSE_EPOCHS = 100  # the sparse MLP's epochs (the first model's: 300)
 
 
 def for_scan(prompt: Prompt, scan: Scan) -> Prompt:
@@ -426,15 +436,12 @@ def for_scan(prompt: Prompt, scan: Scan) -> Prompt:
     superpoints.DENSE_POINTS points (cut with a smaller merge size and fewer neighbours, so
     finer) the prompt with its sparse members in place of its own when it has them
     (`PrototypeDetector.sparse`), else the prompt itself (so a dense scan never sees them).
-    Only the members (MLP, kNN, LightGBM) change: orientation, label transfer and priors stay."""
+    Only the MLP and kNN change: LightGBM, orientation, label transfer and priors stay."""
     if not is_sparse(scan.n) or f"{SPARSE_PREFIX}w0" not in prompt.tensors:
         return prompt
     n = len(SPARSE_PREFIX)
     tensors = {**prompt.tensors, **{k[n:]: v for k, v in prompt.tensors.items() if k.startswith(SPARSE_PREFIX)}}
-    meta = {k: v for k, v in prompt.meta.items() if k != "gbm"}
-    if prompt.meta.get(f"{SPARSE_PREFIX}gbm"):
-        meta["gbm"] = prompt.meta[f"{SPARSE_PREFIX}gbm"]
-    return Prompt(tensors=tensors, meta=meta)
+    return Prompt(tensors=tensors, meta=prompt.meta)  # LightGBM: the first model's
 
 
 def second_cut_probabilities(prompt: Prompt, scan: Scan, m: Moments, rot: np.ndarray) -> np.ndarray:
@@ -550,11 +557,11 @@ class PrototypeDetector:
     # 1: the MLP's fit computes its activations and gradients in float32 (parameters and Adam's
     # moments stay float64); 0: all float64, as before (bit for bit). See `_fit`.
     fit32: int = 1
-    # 1: beside the model for dense scans, fit a second one (MLP, kNN, LightGBM) on the stored
-    # shapes as 10k-point scans are cut (`cached_samples`), which labels scans under
-    # superpoints.DENSE_POINTS points together with the first (`for_scan`, SPARSE_SHARE). Off: see
-    # SPARSE_SHARE for what it measured and cost.
-    sparse: int = 0
+    # 1: beside the model for dense scans, fit a second one (MLP and kNN) on the stored shapes as
+    # 10k-point scans are cut (`cached_samples`), which labels scans under superpoints.DENSE_POINTS
+    # points together with the first (`for_scan`, SPARSE_SHARE); 0: the first model alone (dense
+    # scans get the same labels either way). See SPARSE_SHARE for what it measured and costs.
+    sparse: int = 1
 
     def tune(self, shapes: Sequence[Scan], parts: Sequence[str], progress: Progress | None = None) -> Prompt:
         """Fit the superpoint classifier on labeled shapes (class 0 = other, class j + 1 = parts[j])."""
@@ -582,8 +589,11 @@ class PrototypeDetector:
             tensors.update({f"edge_{k}": v for k, v in edge.items()})
             sizes = [typical_sizes(_remap(sh, parts), np.asarray(sh.ins), len(parts)) for sh in labeled]
             tensors["least"] = np.array([LEAST * min((f for s in sizes for f in s[j]), default=0.0) for j in range(len(parts))], np.float32)
+        stored = [(sh.xyz, _remap(sh, parts), sh.ins, getattr(sh, "confirmed", None)) for sh in labeled]
         if len(labeled) <= TRANSFER_SHAPES:
-            tensors.update(shape_references([(sh.xyz, _remap(sh, parts), sh.ins, getattr(sh, "confirmed", None)) for sh in labeled], self.seed))
+            tensors.update(shape_references(stored, self.seed))
+        elif ensemble.SPARSE_TRANSFER > 0:  # for sparse scans only (pipeline.ensemble.SPARSE_TRANSFER)
+            tensors.update(sparse_references(stored[: ensemble.SPARSE_TRANSFER_SHAPES], len(parts) + 1, self.seed))
         tensors["size_min"] = smallest_instances([(_remap(sh, parts), sh.ins) for sh in labeled], len(parts))
         tensors.update(fit_knn((x - tensors["mean"]) / tensors["std"], y, w, self.seed))
         gbm = fit_gbm(x, y, w, len(parts) + 1, self.seed)
@@ -593,7 +603,7 @@ class PrototypeDetector:
         tensors["facing"] = np.concatenate([a[6] for a in samples]).astype(np.float32)
         sparse = self._sparse_model(samples, len(parts) + 1, labeled) if self.sparse else None
         if sparse is not None:
-            tensors.update({f"{SPARSE_PREFIX}{k}": v for k, v in sparse[0].items()})
+            tensors.update({f"{SPARSE_PREFIX}{k}": v for k, v in sparse.items()})
         if progress:
             progress(1.0, "done")
         meta = {
@@ -609,24 +619,23 @@ class PrototypeDetector:
         }
         if gbm:
             meta["gbm"] = gbm
-        if sparse is not None and sparse[1]:
-            meta[f"{SPARSE_PREFIX}gbm"] = sparse[1]
         from pipeline import borders
 
         meta.update(borders.prompt_meta(labeled, self.seed))  # pipeline.borders: instance borders learned from the store
         return Prompt(tensors=tensors, meta=meta)
 
-    def _sparse_model(self, samples: Sequence[tuple[np.ndarray, ...]], classes: int, labeled: Sequence[Scan]) -> tuple[dict[str, np.ndarray], str | None] | None:
-        """The sparse model's tensors (MLP and kNN) and LightGBM text, fitted on the stored
-        shapes' sparse rows (`cached_samples`), when the store holds a dense shape to cut them
-        from (a store of sparse shapes alone trains its one model on sparse cuts already)."""
+    def _sparse_model(self, samples: Sequence[tuple[np.ndarray, ...]], classes: int, labeled: Sequence[Scan]) -> dict[str, np.ndarray] | None:
+        """The sparse model's tensors (an MLP of SPARSE_EPOCHS epochs and kNN rows; its LightGBM is
+        the first model's), fitted on the stored shapes' sparse rows (`cached_samples`), when the
+        store holds a dense shape to cut them from (a store of sparse shapes alone trains its one
+        model on sparse cuts already)."""
         x, y, w = (np.concatenate(a) for a in list(zip(*samples))[7:10])
         if not len(y) or all(is_sparse(s.n) for s in labeled) or np.unique(y).size < 2:
             return None
         with _one_blas_thread():
-            tensors, _ = self._fit(x, y, w, classes)
+            tensors, _ = replace(self, epochs=SPARSE_EPOCHS)._fit(x, y, w, classes)
         tensors.update(fit_knn((x - tensors["mean"]) / tensors["std"], y, w, self.seed))
-        return tensors, fit_gbm(x, y, w, classes, self.seed)
+        return tensors
 
     def _fit(
         self, x: np.ndarray, y: np.ndarray, w: np.ndarray, classes: int, progress: Progress | None = None
