@@ -137,24 +137,25 @@ both on: labels right upright / z-up 0.805 / 0.805 off, 0.838 / 0.810 cuts alone
 transfer alone, 0.887 / 0.811 both: the z-up frame is found 6 degrees off and the box-normalized
 transfer gains nothing there (orientation must be exact for it).
 Next session (s12k10), kept: the gated transfer alone (no extra cuts) with the sparse model on
-(`PrototypeDetector.sparse`, now the default, with a cheaper MLP: SPARSE_EPOCHS 100, and the
-first model's LightGBM) gives 10k 56.1 / 56.0 / 55.6 over seeds 0 1 2 (mean 55.9, mAP50 44.5;
-Bottle 83.9, StorageFurniture 49.3, Table 34.6), **-2.6** against canonical 58.5 (58.9 / 58.4 /
-58.2, bit for bit main's: dense scans never see either). This venv's main: 54.2 / 54.2 / 54.2
-(-4.3). Each alone, 3 seeds: the gated transfer 55.2 (s11k10's code less its cuts, seed 0 55.1);
-the sparse model as it was (300 epochs, its own LightGBM) with the transfer 56.1 / 55.9 / 56.1,
-so the transfer and the sparse model add up. The sparse model cheaper, with the transfer: its MLP
-at 100 epochs 56.0 / 56.0 / 55.9; also without its own LightGBM (kept) 56.0 / 55.9 / 55.7; 50
-epochs 54.9 / 54.8 / 55.3; no own MLP (the first model's, with the sparse kNN and LightGBM)
-55.3 / 55.5 / 55.4, kNN alone 55.2 / 55.2 / 55.3; its MLP 60 epochs from the first model's
-weights 56.0 / 55.8 / 55.8. The transfer's trust (`transfer.leave_one_out`) now samples each
-reference's points at random: s11k10's took each reference's first points, which keep the scan's
-order (a demo chair's 512 first points are its seat: every other class got trust 0) and cut to
-LOO_POINTS = 512 of each reference, 8 x 7 alignments cost 0.5 s (1.2 s at 1,024 query points
-against full references). An alignment that may also turn by up to 15 degrees (Kabsch inside the
-ICP) gave 56.1 / 55.9 / 55.8 and left the z-up kettle at 0.808 (0.811 without; upright 0.818,
-no transfer 0.805): not kept; the kettle test passes without the extra cuts. Cost (`partslip
-bench detect`, 16 StorageFurniture shapes, quiet machine): see prototype.SPARSE_SHARE.
+(`PrototypeDetector.sparse`, now the default, with a cheaper MLP: SPARSE_EPOCHS 100, and the first
+model's LightGBM) gives 10k 56.1 / 56.0 / 55.6 over seeds 0 1 2 (mean 55.9, mAP50 44.5; Bottle 83.9,
+StorageFurniture 49.3, Table 34.6), **-2.6** against canonical 58.5 (58.9 / 58.4 / 58.2, bit for bit
+main's: dense scans never see either). This venv's main: 54.2 / 54.2 / 54.2 (-4.3). Each alone, 3
+seeds: the gated transfer 55.2 (s11k10's code less its cuts, with the turn; seed 0 55.1 without);
+the sparse model as it was (300 epochs, its own LightGBM) with the transfer 56.1 / 55.9 / 56.1, so
+the transfer and the sparse model add up. The sparse model cheaper, with the transfer (these variant
+rows with s11k10's first-points leave-one-out below and the 15-degree turn): its MLP at 100 epochs
+56.0 / 56.0 / 55.9; also without its own LightGBM (kept) 56.0 / 55.9 / 55.7; 50 epochs 54.9 / 54.8 /
+55.3; no own MLP (the first model's, with the sparse kNN and LightGBM) 55.3 / 55.5 / 55.4, kNN alone
+55.2 / 55.2 / 55.3; its MLP 60 epochs from the first model's weights 56.0 / 55.8 / 55.8. The
+transfer's trust (`transfer.leave_one_out`) now samples each reference's points at random: s11k10's
+took each reference's first points, which keep the scan's order (a demo chair's 512 first points are
+its seat: every other class got trust 0) and cut to LOO_POINTS = 512 of each reference, 8 x 7
+alignments cost 0.5 s (1.2 s at 1,024 query points against full references). An alignment that may
+also turn by up to 15 degrees (Kabsch inside the ICP) gave 56.1 / 55.9 / 55.8 and left the z-up
+kettle at 0.808 (0.811 without; upright 0.818, no transfer 0.805): not kept; the kettle test passes
+without the extra cuts. Cost (`partslip bench detect`, 16 StorageFurniture shapes, quiet machine):
+see prototype.SPARSE_SHARE.
 """
 
 from __future__ import annotations
