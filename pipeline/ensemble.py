@@ -82,9 +82,11 @@ MEMBERS = (1.0, 1.0, 1.0)
 # smoothing 1) 0.5 and 1.0 were worse than 0 at K=4 and K=8 (K=8: 51.9 -> 50.7 -> 45.2 mIoU).
 TRANSFER = 0.3
 TRANSFER_SHAPES = 2
-# Past TRANSFER_SHAPES, scans under superpoints.DENSE_POINTS points still take the transfer from
-# up to SPARSE_TRANSFER_SHAPES stored shapes, at SPARSE_TRANSFER times the trust of the class the
-# members pick (`trusted_share`; pipeline/features.py has the 10k measurements, s11k10 / s12k10).
+# Past TRANSFER_SHAPES, scans under superpoints.DENSE_POINTS points and scans whose normals were
+# estimated (superpoints.normals_estimated: the transfer reads no normals) still take the transfer
+# from up to SPARSE_TRANSFER_SHAPES stored shapes, at SPARSE_TRANSFER times the trust of the class
+# the members pick (`trusted_share`; pipeline/features.py has the 10k and no-normals measurements,
+# s11k10 / s12k10).
 SPARSE_TRANSFER = 0.6
 SPARSE_TRANSFER_SHAPES = 8  # stored shapes kept as references for sparse scans (each costs 2 alignments a proposal)
 
@@ -115,10 +117,11 @@ def members(t: dict[str, np.ndarray], meta: dict, mlp: np.ndarray, x: np.ndarray
     return out / total
 
 
-def blend(t: dict[str, np.ndarray], probs: np.ndarray, xyz: np.ndarray, hull: np.ndarray, sp) -> np.ndarray:
+def blend(t: dict[str, np.ndarray], probs: np.ndarray, xyz: np.ndarray, hull: np.ndarray, sp, estimated: bool = False) -> np.ndarray:
     """`probs` averaged with the label transfer's votes when the prompt has references: weight
     TRANSFER while the store held at most TRANSFER_SHAPES shapes, and past that on sparse scans
-    only, per superpoint (`trusted_share`); xyz and hull already in the stored shapes' frame."""
+    and scans whose normals were `estimated` only, per superpoint (`trusted_share`); xyz and hull
+    already in the stored shapes' frame."""
     from pipeline.superpoints import is_sparse
     from pipeline.transfer import from_tensors
 
@@ -126,7 +129,7 @@ def blend(t: dict[str, np.ndarray], probs: np.ndarray, xyz: np.ndarray, hull: np
     if refs is None:
         return probs
     few = "transfer_sparse" not in t and len(refs.start) - 1 <= TRANSFER_SHAPES
-    if (TRANSFER <= 0) if few else (SPARSE_TRANSFER <= 0 or not is_sparse(len(sp.labels)) or "transfer_trust" not in t):
+    if (TRANSFER <= 0) if few else (SPARSE_TRANSFER <= 0 or not (estimated or is_sparse(len(sp.labels))) or "transfer_trust" not in t):
         return probs
     votes = _votes(refs, xyz, hull, sp, probs.shape[1])
     known = votes.sum(axis=1, keepdims=True) > 0

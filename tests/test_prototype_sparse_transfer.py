@@ -57,9 +57,11 @@ def test_sparse_scans_take_the_transfer_where_the_members_predict_a_trusted_clas
     out = ensemble.blend(flipped, probs, xyz, xyz, sp)
     assert (out[top].argmax(axis=1) == 1).mean() > 0.9
     assert np.array_equal(out[~top & (cls == 0)].argmax(axis=1), probs[~top & (cls == 0)].argmax(axis=1))
-    # a dense scan never sees the references of a store past TRANSFER_SHAPES shapes
+    # a dense scan never sees the references of a store past TRANSFER_SHAPES shapes ...
     monkeypatch.setattr(superpoints, "is_sparse", lambda n, dense_points=0: False)
     assert ensemble.blend(flipped, probs, xyz, xyz, sp) is probs
+    # ... unless its normals were estimated (the transfer reads no normals)
+    assert (ensemble.blend(flipped, probs, xyz, xyz, sp, estimated=True)[top].argmax(axis=1) == 1).mean() > 0.9
 
 
 def test_tuning_past_the_few_shot_stores_keeps_references_and_their_trust(monkeypatch):

@@ -401,7 +401,7 @@ def probabilities(prompt: Prompt, scan: Scan, sp: Superpoints, m: Moments, rot: 
     smoothing) and the (S, D) descriptors, in the frame `rot`."""
     x = features(m, rot)
     probs = members(prompt.tensors, prompt.meta, _forward(prompt.tensors, x), x)
-    return smooth(blend(prompt.tensors, probs, scan.xyz @ rot.T, m.hull @ rot.T, sp), m, SMOOTH), x
+    return smooth(blend(prompt.tensors, probs, scan.xyz @ rot.T, m.hull @ rot.T, sp, normals_estimated(scan)), m, SMOOTH), x
 
 
 SPARSE_PREFIX = "sparse_"  # the sparse model's tensors in the prompt (and its LightGBM text in the meta)
