@@ -89,6 +89,7 @@ TRANSFER_SHAPES = 2
 # s11k10 / s12k10).
 SPARSE_TRANSFER = 0.6
 SPARSE_TRANSFER_SHAPES = 8  # stored shapes kept as references for sparse scans (each costs 2 alignments a proposal)
+SPARSE_FIT_POINTS = 2048  # voting points each of those alignments is fitted on (`transfer._align`)
 
 # The transfer's share on a scan shrinks with AGREEMENT_POWER of its agreement with the descriptor
 # members there (the size-weighted share of superpoints where both pick the same class): a stored
@@ -131,7 +132,7 @@ def blend(t: dict[str, np.ndarray], probs: np.ndarray, xyz: np.ndarray, hull: np
     few = "transfer_sparse" not in t and len(refs.start) - 1 <= TRANSFER_SHAPES
     if (TRANSFER <= 0) if few else (SPARSE_TRANSFER <= 0 or not (estimated or is_sparse(len(sp.labels))) or "transfer_trust" not in t):
         return probs
-    votes = _votes(refs, xyz, hull, sp, probs.shape[1])
+    votes = _votes(refs, xyz, hull, sp, probs.shape[1], 0 if few else SPARSE_FIT_POINTS)
     known = votes.sum(axis=1, keepdims=True) > 0
     size = np.bincount(sp.labels, minlength=sp.count)
     if few:
@@ -144,7 +145,7 @@ def blend(t: dict[str, np.ndarray], probs: np.ndarray, xyz: np.ndarray, hull: np
 _VOTES: dict[str, np.ndarray] = {}  # the last scans' transfer votes, by content
 
 
-def _votes(refs, xyz: np.ndarray, hull: np.ndarray, sp, classes: int) -> np.ndarray:
+def _votes(refs, xyz: np.ndarray, hull: np.ndarray, sp, classes: int, fit: int = 0) -> np.ndarray:
     """The transfer's votes (`pipeline.transfer.transfer`), remembered for the last two inputs: a
     sparse scan is labeled by both models (`prototype.for_scan`), each blending the same votes,
     and their 16 alignments are most of what its proposal costs."""
@@ -153,10 +154,10 @@ def _votes(refs, xyz: np.ndarray, hull: np.ndarray, sp, classes: int) -> np.ndar
     h = hashlib.sha1()
     for a in (refs.xyz, refs.cls, refs.start, np.ascontiguousarray(xyz), np.ascontiguousarray(hull), sp.labels):
         h.update(np.ascontiguousarray(a).tobytes())
-    key = f"{h.hexdigest()}:{sp.count}:{classes}"
+    key = f"{h.hexdigest()}:{sp.count}:{classes}:{fit}"
     votes = _VOTES.get(key)
     if votes is None:
-        votes = transfer(refs, xyz, hull, sp.labels, sp.count, classes).votes
+        votes = transfer(refs, xyz, hull, sp.labels, sp.count, classes, fit=fit).votes
         while len(_VOTES) >= 2:
             _VOTES.pop(next(iter(_VOTES)), None)
         _VOTES[key] = votes

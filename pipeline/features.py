@@ -156,6 +156,13 @@ also turn by up to 15 degrees (Kabsch inside the ICP) gave 56.1 / 55.9 / 55.8 an
 kettle at 0.808 (0.811 without; upright 0.818, no transfer 0.805): not kept; the kettle test passes
 without the extra cuts. Cost (`partslip bench detect`, 16 StorageFurniture shapes, quiet machine):
 see prototype.SPARSE_SHARE.
+Scans whose normals were estimated (`superpoints.normals_estimated`) take the same trusted transfer
+(it reads no normals): no normals 55.6 (55.7 / 56.1 / 55.1, -2.9) -> 56.4 (56.4 / 56.7 / 56.2,
+-2.1), mAP50 51.3 either way; with each alignment fitted on every voting point rather than on at
+most 2,048 of them (ensemble.SPARSE_FIT_POINTS, kept) 56.8 (56.9 / 57.0 / 56.5), but the prototype's
+labeling of a 50k scan without normals cost 0.68-1.01 s against 0.52-0.58 s with the fitted
+subsample and 0.22-0.35 s on main (three StorageFurniture test shapes, warm, votes not cached); 10k
+with the subsample 56.2 / 55.9 / 55.5 (mean 55.9, as without it).
 """
 
 from __future__ import annotations

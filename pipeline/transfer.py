@@ -109,9 +109,23 @@ def voters(labels: np.ndarray, count: int, per: int = PER_SUPERPOINT, seed: int 
     return np.sort(order[rank < per])
 
 
-def _align(q: np.ndarray, r: np.ndarray, tree: cKDTree) -> tuple[np.ndarray, float]:
-    """q under a per-axis scale and shift fitted by ICP onto r (both directions), and its chamfer."""
+def _align(q: np.ndarray, r: np.ndarray, tree: cKDTree, fit: int = 0) -> tuple[np.ndarray, float]:
+    """q under a per-axis scale and shift fitted by ICP onto r (both directions), and its chamfer;
+    `fit` > 0: fitted on (and the chamfer of) every k-th point of q, at most `fit` of them, the
+    rest moved alike (the fit's cost grows with the points, the shift and scale barely do)."""
+    if 0 < fit < len(q):
+        sub = q[:: -(-len(q) // fit)]
+        _, chamfer, (scale, mu_s, mu_d) = _fit_align(sub, r, tree)
+        return (q - mu_s) * scale + mu_d, chamfer
+    moved, chamfer, _ = _fit_align(q, r, tree)
+    return moved, chamfer
+
+
+def _fit_align(q: np.ndarray, r: np.ndarray, tree: cKDTree) -> tuple[np.ndarray, float, tuple[np.ndarray, ...]]:
+    """`_align` on all of q: moved q, its chamfer and the (scale, source mean, target mean)."""
     moved = q.copy()
+    scale = np.ones(3)
+    mu_s = mu_d = np.zeros(3)
     back = cKDTree(moved)
     for _ in range(ICP_STEPS):
         _, to_r = tree.query(moved)
@@ -125,7 +139,7 @@ def _align(q: np.ndarray, r: np.ndarray, tree: cKDTree) -> tuple[np.ndarray, flo
         back = cKDTree(moved)
     d_r, _ = tree.query(moved)
     d_q, _ = back.query(r)
-    return moved, float(d_r.mean() + d_q.mean()) / 2
+    return moved, float(d_r.mean() + d_q.mean()) / 2, (scale, mu_s, mu_d)
 
 
 @dataclass(frozen=True, eq=False)
@@ -136,8 +150,11 @@ class Transfer:
     weight: np.ndarray  # (F,) each fit's share of the vote
 
 
-def transfer(refs: References, xyz: np.ndarray, hull: np.ndarray, labels: np.ndarray, count: int, classes: int, mirror: bool = True) -> Transfer:
-    """Class shares per superpoint from the stored shapes (the scan already in their frame)."""
+def transfer(
+    refs: References, xyz: np.ndarray, hull: np.ndarray, labels: np.ndarray, count: int, classes: int, mirror: bool = True, fit: int = 0,
+) -> Transfer:
+    """Class shares per superpoint from the stored shapes (the scan already in their frame);
+    `fit`: each alignment fitted on at most that many voting points (`_align`)."""
     pts = voters(labels, count)
     q = box_normalized(np.asarray(xyz, np.float64)[pts], np.asarray(hull, np.float64))
     near, dist, cost = [], [], []
@@ -147,7 +164,7 @@ def transfer(refs: References, xyz: np.ndarray, hull: np.ndarray, labels: np.nda
         for flip in (1.0, -1.0) if mirror else (1.0,):
             target = ref * np.array([flip, 1.0, 1.0])
             tree = cKDTree(target)
-            moved, chamfer = _align(q, target, tree)
+            moved, chamfer = _align(q, target, tree, fit)
             d, nn = tree.query(moved)
             near.append(nn + lo)
             dist.append(d)

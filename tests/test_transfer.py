@@ -45,6 +45,21 @@ def test_a_shape_transferred_onto_a_stretched_copy_keeps_its_labels():
     assert m.count.sum() == chair.n
 
 
+def test_an_alignment_fitted_on_a_subsample_moves_every_point_alike():
+    """`transfer(..., fit=k)`: each alignment is fitted on at most k voting points (sparse scans'
+    references: ensemble.SPARSE_FIT_POINTS); the labels still land, and k past the voters is the full fit."""
+    chair = generate("Chair", seed=0, points=POINTS)
+    t = from_tensors(shape_references([(chair.xyz, chair.sem, chair.ins, None)], seed=0))
+    stretched = chair.xyz * np.array([1.3, 0.8, 1.0], np.float32)
+    sp = compute_superpoints(chair)
+    args = (t, stretched, stretched, sp.labels, sp.count, len(chair.parts) + 1)
+    full, sub = transfer(*args), transfer(*args, fit=200)
+    assert len(sub.points) > 1000  # the fit saw a fifth of the voters or less
+    hit = ((sub.votes.argmax(axis=1) - 1)[sp.labels] == chair.sem).mean()
+    assert hit > 0.85, hit
+    assert np.array_equal(transfer(*args, fit=len(full.points)).votes, full.votes)
+
+
 def test_transfer_share_falls_when_the_transfer_disagrees_with_the_members():
     probs = np.tile([[0.2, 0.8]], (10, 1))  # the members: part 1 everywhere
     size = np.ones(10)

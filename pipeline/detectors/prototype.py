@@ -425,8 +425,9 @@ SPARSE_PREFIX = "sparse_"  # the sparse model's tensors in the prompt (and its L
 # less: `partslip bench detect` (16 StorageFurniture shapes, quiet machine) cold tune from the
 # store 6.7 s -> 9.1 s, warm 4.6 s -> 6.7 s (the sparse MLP, the transfer's references and their
 # leave-one-out trust); a prepared 50k scan's proposal 0.10 s either way; the prototype's labeling
-# of a 10k-point scan (8 references, each and its mirror aligned once: `ensemble._votes`) 0.4 s ->
-# 0.9-1.1 s CPU, under a 50k scan's 1.2-1.4 s.
+# of a 10k-point scan (8 references, each and its mirror aligned once: `ensemble._votes`, each
+# alignment fitted on at most ensemble.SPARSE_FIT_POINTS voters) 0.4 s -> 0.7-1.0 s CPU, as a 50k
+# scan's 0.9-1.1 s in the same script.
 SPARSE_SHARE = 0.5
 SPARSE_EPOCHS = 100  # the sparse MLP's epochs (the first model's: 300)
 
