@@ -1,7 +1,7 @@
 """The prototype's ensemble: k nearest neighbours and gradient boosting (LightGBM) beside its MLP
 on the same superpoint descriptors, label transfer from the stored shapes while few are stored
-and, past that, on sparse scans where it is trusted (`pipeline.transfer`), and a size prior on
-instance scores (issue 11, items 3-4). Every choice
+and, past that, on sparse scans and scans without normals where it is trusted
+(`pipeline.transfer`), and a size prior on instance scores (issue 11, items 3-4). Every choice
 below was measured on the dev split; the numbers sit beside its constant.
 
 Each member gives class probabilities (S, 1 + parts); the prototype averages the members it has.
@@ -13,6 +13,7 @@ never run).
 from __future__ import annotations
 
 import hashlib
+import threading
 from functools import lru_cache
 
 import numpy as np
@@ -143,6 +144,7 @@ def blend(t: dict[str, np.ndarray], probs: np.ndarray, xyz: np.ndarray, hull: np
 
 
 _VOTES: dict[str, np.ndarray] = {}  # the last scans' transfer votes, by content
+_VOTES_LOCK = threading.Lock()  # the app proposes from a thread pool
 
 
 def _votes(refs, xyz: np.ndarray, hull: np.ndarray, sp, classes: int, fit: int = 0) -> np.ndarray:
@@ -155,19 +157,22 @@ def _votes(refs, xyz: np.ndarray, hull: np.ndarray, sp, classes: int, fit: int =
     for a in (refs.xyz, refs.cls, refs.start, np.ascontiguousarray(xyz), np.ascontiguousarray(hull), sp.labels):
         h.update(np.ascontiguousarray(a).tobytes())
     key = f"{h.hexdigest()}:{sp.count}:{classes}:{fit}"
-    votes = _VOTES.get(key)
+    with _VOTES_LOCK:
+        votes = _VOTES.get(key)
     if votes is None:
         votes = transfer(refs, xyz, hull, sp.labels, sp.count, classes, fit=fit).votes
-        while len(_VOTES) >= 2:
-            _VOTES.pop(next(iter(_VOTES)), None)
-        _VOTES[key] = votes
+        with _VOTES_LOCK:
+            while len(_VOTES) >= 2:
+                _VOTES.pop(next(iter(_VOTES)))
+            _VOTES[key] = votes
     return votes
 
 
 def trusted_share(probs: np.ndarray, votes: np.ndarray, known: np.ndarray, size: np.ndarray, trust: np.ndarray) -> np.ndarray:
-    """(S,) the transfer's share per superpoint on a sparse scan: SPARSE_TRANSFER times the trust
-    of the class the members pick there (`pipeline.transfer.leave_one_out`) against the members'
-    1 - SPARSE_TRANSFER, weighed by the agreement as in `transfer_share`."""
+    """(S,) the transfer's share per superpoint on a sparse scan (or one without normals):
+    SPARSE_TRANSFER times the trust of the class the members pick there
+    (`pipeline.transfer.leave_one_out`) against the members' 1 - SPARSE_TRANSFER, weighed by the
+    agreement as in `transfer_share`."""
     same = (votes.argmax(axis=1) == probs.argmax(axis=1)) | ~known
     agreement = float(size @ same) / max(float(size.sum()), 1e-12)
     w = SPARSE_TRANSFER * np.asarray(trust, np.float64)[probs.argmax(axis=1)] * agreement**AGREEMENT_POWER
