@@ -59,3 +59,12 @@ def test_a_sparse_scan_is_labeled_with_the_sparse_model_too(tuned):
 
 def test_the_option_is_read_from_the_spec():
     assert load_detector("prototype:sparse=0").sparse == 0 and load_detector("prototype").sparse == 1  # on by default
+
+
+def test_the_sparse_model_fits_on_a_bounded_sample_of_its_rows(monkeypatch):
+    from pipeline.demo import generate
+
+    train = [generate("Kettle", seed=0, points=DENSE_POINTS)]
+    monkeypatch.setattr(P, "SPARSE_ROWS", 40)
+    both = P.PrototypeDetector(epochs=5, sparse=1).tune(train, list(train[0].parts))
+    assert 0 < len(both.tensors["sparse_knn_x"]) <= 40 < len(both.tensors["knn_x"])

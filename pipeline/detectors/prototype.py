@@ -430,6 +430,12 @@ SPARSE_PREFIX = "sparse_"  # the sparse model's tensors in the prompt (and its L
 # scan's 0.9-1.1 s in the same script.
 SPARSE_SHARE = 0.5
 SPARSE_EPOCHS = 100  # the sparse MLP's epochs (the first model's: 300)
+# Rows the sparse model is fitted on at most (a seeded sample): 16 StorageFurniture shapes give
+# 11,294 sparse rows, 18,100 when the shapes came without normals (their cuts are finer), and the
+# tune from such a store took 10.8 s (`bench detect --data` of no-normals copies) against 7.4 s
+# without the sparse model. The dev split's 8-shot stores hold 4,610-8,834, so its 10k row is the
+# same under this cap; a cap of 6,000 cut it to 55.4 / 55.8 / 55.4 (mean 55.5, from 55.9).
+SPARSE_ROWS = 9000
 
 
 def for_scan(prompt: Prompt, scan: Scan) -> Prompt:
@@ -633,6 +639,9 @@ class PrototypeDetector:
         x, y, w = (np.concatenate(a) for a in list(zip(*samples))[7:10])
         if not len(y) or all(is_sparse(s.n) for s in labeled) or np.unique(y).size < 2:
             return None
+        if len(y) > SPARSE_ROWS:  # a seeded sample: the fit's cost grows with its rows
+            keep = np.sort(np.random.default_rng(self.seed).permutation(len(y))[:SPARSE_ROWS])
+            x, y, w = x[keep], y[keep], w[keep]
         with _one_blas_thread():
             tensors, _ = replace(self, epochs=SPARSE_EPOCHS)._fit(x, y, w, classes)
         tensors.update(fit_knn((x - tensors["mean"]) / tensors["std"], y, w, self.seed))
