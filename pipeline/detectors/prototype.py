@@ -424,7 +424,8 @@ SPARSE_PREFIX = "sparse_"  # the sparse model's tensors in the prompt (and its L
 # the table), and an MLP of SPARSE_EPOCHS epochs beside the first model's LightGBM keeps that for
 # less: `partslip bench detect` (16 StorageFurniture shapes, quiet machine) cold tune from the
 # store 6.7 s -> 9.1 s, warm 4.6 s -> 6.7 s (the sparse MLP, the transfer's references and their
-# leave-one-out trust); a prepared 50k scan's proposal 0.10 s either way; the prototype's labeling
+# leave-one-out trust), with SPARSE_ROWS 7.9 s and 5.7 s (the same shapes without normals: 7.4 s
+# -> 9.4 s cold, 6.2 s -> 7.5 s warm); a prepared 50k scan's proposal 0.10 s either way; the prototype's labeling
 # of a 10k-point scan (8 references, each and its mirror aligned once: `ensemble._votes`, each
 # alignment fitted on at most ensemble.SPARSE_FIT_POINTS voters) 0.4 s -> 0.7-1.0 s CPU, as a 50k
 # scan's 0.9-1.1 s in the same script.
