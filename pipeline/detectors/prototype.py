@@ -420,15 +420,15 @@ SPARSE_PREFIX = "sparse_"  # the sparse model's tensors in the prompt (and its L
 # superpoint oracle is not what is lost at 10k (Bottle lid 99.6 -> 99.3, StorageFurniture 84.3 ->
 # 82.2 official mIoU, seed 0), the labeling is: 87.8 -> 80.9 and 53.5 -> 47.7.
 # On by default since s12k10: with the sparse label transfer (pipeline.ensemble.SPARSE_TRANSFER)
-# the two add up, 10k 55.9 over seeds 0 1 2 (-2.6 against canonical; pipeline/features.py has
-# the table), and an MLP of SPARSE_EPOCHS epochs beside the first model's LightGBM keeps that for
+# the two add up, 10k 55.9 over seeds 0 1 2 (-2.6 against canonical; pipeline/features.py has the
+# table), and an MLP of SPARSE_EPOCHS epochs beside the first model's LightGBM keeps that for
 # less: `partslip bench detect` (16 StorageFurniture shapes, quiet machine) cold tune from the
 # store 6.7 s -> 9.1 s, warm 4.6 s -> 6.7 s (the sparse MLP, the transfer's references and their
 # leave-one-out trust), with SPARSE_ROWS 7.9 s and 5.7 s (the same shapes without normals: 7.4 s
-# -> 9.4 s cold, 6.2 s -> 7.5 s warm); a prepared 50k scan's proposal 0.10 s either way; the prototype's labeling
-# of a 10k-point scan (8 references, each and its mirror aligned once: `ensemble._votes`, each
-# alignment fitted on at most ensemble.SPARSE_FIT_POINTS voters) 0.4 s -> 0.7-1.0 s CPU, as a 50k
-# scan's 0.9-1.1 s in the same script.
+# -> 9.4 s cold, 6.2 s -> 7.5 s warm); a prepared 50k scan's proposal 0.10-0.15 s either way; the
+# prototype's labeling of a 10k-point scan (8 references, each and its mirror aligned once:
+# `ensemble._votes`, each alignment fitted on at most ensemble.SPARSE_FIT_POINTS voters) 0.4 s ->
+# 0.7-1.0 s CPU, as a 50k scan's 0.9-1.1 s in the same script.
 SPARSE_SHARE = 0.5
 SPARSE_EPOCHS = 100  # the sparse MLP's epochs (the first model's: 300)
 # Rows the sparse model is fitted on at most (a seeded sample): 16 StorageFurniture shapes give
@@ -600,7 +600,7 @@ class PrototypeDetector:
         stored = [(sh.xyz, _remap(sh, parts), sh.ins, getattr(sh, "confirmed", None)) for sh in labeled]
         if len(labeled) <= TRANSFER_SHAPES:
             tensors.update(shape_references(stored, self.seed))
-        elif ensemble.SPARSE_TRANSFER > 0:  # for sparse scans only (pipeline.ensemble.SPARSE_TRANSFER)
+        elif ensemble.SPARSE_TRANSFER > 0:  # for sparse scans and scans without normals only (pipeline.ensemble.SPARSE_TRANSFER)
             tensors.update(sparse_references(stored[: ensemble.SPARSE_TRANSFER_SHAPES], len(parts) + 1, self.seed))
         tensors["size_min"] = smallest_instances([(_remap(sh, parts), sh.ins) for sh in labeled], len(parts))
         tensors.update(fit_knn((x - tensors["mean"]) / tensors["std"], y, w, self.seed))
