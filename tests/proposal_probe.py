@@ -17,10 +17,11 @@ def main(argv: list[str]) -> int:
     from app import annotator as A
     from app.editing import global_instances
     import pipeline.region as region
-    from tests.proposal_replay import _set, _shape, session_of
+    from tests.proposal_replay import _shape, session_of
+    from tests.replay import apply_overrides
 
     folder, state, want = Path(argv[0]), argv[1], int(argv[2])
-    _set(argv[3:])
+    apply_overrides(argv[3:])
     meta = json.loads((folder / f"{state}.json").read_text())
     arrays = dict(np.load(folder / f"{state}.npz"))
     scan, _, _, edges = _shape(meta["path"])

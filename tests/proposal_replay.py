@@ -25,12 +25,13 @@ instance from nothing.
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from tests.replay import apply_overrides
 
 BINS = (-1.0, 0.0, 0.3, 0.5, 0.7, 0.8, 0.9, 1.01)  # start IoU bins (-1: no proposal overlapping it)
 
@@ -183,23 +184,10 @@ def traced(session, gt_sem, gt_ins, edges, target: float | None = None) -> list[
     return rows
 
 
-def _set(assignments: list[str]) -> None:
-    for item in assignments:
-        name, _, value = item.partition("=")
-        module, _, const = name.rpartition(".")
-        mod = importlib.import_module({"region": "pipeline.region", "click_rules": "pipeline.click_rules",
-                                       "confidence": "pipeline.confidence", "editing": "app.editing",
-                                       "annotator": "app.annotator", "borders": "pipeline.borders",
-                                       "region_graph": "pipeline.region_graph"}.get(module, module))
-        if not hasattr(mod, const):
-            raise SystemExit(f"{module} has no {const}")
-        setattr(mod, const, eval(value, {"np": np}))  # a measurement switch typed by the person running it
-
-
 def replay(folder: Path, min_stored: int, max_stored: int, scratch: bool, assignments: list[str], dump: Path | None, only: str | None) -> dict:
     from app.editing import global_instances
 
-    _set(assignments)
+    apply_overrides(assignments)
     results = []
     metas = sorted(folder.glob("*.json"))
     for mpath in metas:
@@ -232,7 +220,7 @@ def replay_odds(folder: Path, min_stored: int, max_stored: int, scratch: bool, a
     """`replay` on a tests.replay capture (its category folder): the sessions as tests.replay rebuilds them."""
     from tests.replay import Replayer
 
-    _set(assignments)
+    apply_overrides(assignments)
     rep = Replayer(folder)
     metas = sorted((json.loads(p.read_text()) for p in (folder / "sessions").glob("*.json")), key=lambda m: (m["id"], m["order"]))
     results = []

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-MODULES = ("pipeline.region", "pipeline.region_graph", "pipeline.click_rules", "pipeline.borders", "app.editing", "app.annotator")
+MODULES = ("pipeline.region", "pipeline.region_graph", "pipeline.click_rules", "pipeline.borders", "pipeline.confidence", "app.editing", "app.annotator")
 VARIANT_KEYS = ("border_context", "border_spacing", "border_v", "border_per_u")
 
 
