@@ -25,14 +25,14 @@ Measured (fused PartNet-Mobility scans, 50k points):
   (StorageFurniture_44781 0.91), Oven_101917's knobs (0.98 / 0.97 / 0.93); handles and most
   knobs (under ~100 points) are not found;
 - the simulated annotator (app.annotator.COPIES; the press counted as a click; clicks include
-  junk removals; `traj.py`, a copy of traj.py that counts them):
+  junk removals; `traj.py`, an earlier session's script that counts them, lost with its machine):
   from nothing, held-out set (Table 7, StorageFurniture 8, Refrigerator 4, Oven 4: 163 instances),
   COPIES off 1247 clicks (7.65 a instance) -> on 1190 (7.30): 23 presses; the legs of
   Table_26657 / _28164 / _32932 come as 3 copies at IoU 0.91-0.97 (-22 clicks each), but door
   copies at IoU 0.83 cost more to finish than a fresh door (StorageFurniture_45354 +5, _46120 +4).
   Tuning set (Table 1-6, StorageFurniture 1-8: 97 instances): off 754 (7.77) -> on 766 (7.90;
   earlier guards and pressing after every first instance: 785, 8.09). Store replays, 4+ stored
-  (`rp.py`, rp.py with settings reaching this module): Oven 154 -> 161,
+  (`rp.py`, an earlier session's store replay with settings reaching this module; `tests.replay` is its successor): Oven 154 -> 161,
   StorageFurniture 252 -> 264 (267 with copies on unlabeled points only), Refrigerator 138 -> 141,
   Table 672 -> 652 (its legs), Bottle 46 -> 46; mean of the five per instance 5.88 -> 5.95.
   The annotator presses after a first instance that reached the target in 3+ clicks

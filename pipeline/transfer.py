@@ -199,8 +199,9 @@ def leave_one_out(refs: References, classes: int) -> np.ndarray:
         return inter
     picks = [int(refs.start[i]) + np.sort(np.random.default_rng(i).permutation(int(refs.start[i + 1] - refs.start[i]))[:LOO_POINTS]) for i in range(shapes)]
     for i in range(shapes):
-        keep = np.concatenate([p for j, p in enumerate(picks) if j != i])
-        start = np.r_[0, np.cumsum([len(p) for j, p in enumerate(picks) if j != i])].astype(np.int64)
+        rest = picks[:i] + picks[i + 1 :]
+        keep = np.concatenate(rest)
+        start = np.r_[0, np.cumsum([len(p) for p in rest])].astype(np.int64)
         others = References(refs.xyz[keep], refs.cls[keep], refs.key[keep], start)
         q = refs.xyz[picks[i]].astype(np.float64)
         votes = transfer(others, q, q, np.arange(len(q)), len(q), classes, mirror=False).votes

@@ -404,7 +404,7 @@ def probabilities(prompt: Prompt, scan: Scan, sp: Superpoints, m: Moments, rot: 
     return smooth(blend(prompt.tensors, probs, scan.xyz @ rot.T, m.hull @ rot.T, sp, normals_estimated(scan)), m, SMOOTH), x
 
 
-SPARSE_PREFIX = "sparse_"  # the sparse model's tensors in the prompt (and its LightGBM text in the meta)
+SPARSE_PREFIX = "sparse_"  # the sparse model's tensors in the prompt (its LightGBM is the first model's)
 # The sparse model's share of a sparse scan's probabilities (`PrototypeDetector.sparse`; the
 # first model's members keep the rest). Issue 11, 10k-point copies of the dev split's test shapes,
 # K=8 (`python -m tests.robustness --kinds 10k`, mIoU; without it 54.4 / 54.2 / 54.2 over seeds
