@@ -14,6 +14,7 @@ import numpy as np
 def main(argv: list[str]) -> int:
     from app.editing import global_instances
     from pipeline.evaluate import load_labeled
+    from pipeline.formats import read_arrays
 
     folder, least = Path(argv[0]), int(argv[1]) if len(argv) > 1 else 4
     bins = np.array([0.0, 0.3, 0.5, 0.6, 0.7, 0.8, 0.9, 1.01])
@@ -22,7 +23,7 @@ def main(argv: list[str]) -> int:
         meta = json.loads(m.read_text())
         if meta["stored"] < least or not meta["proposal"]:
             continue
-        a = np.load(m.with_suffix(".npz"))
+        a = read_arrays(m.with_suffix(".npz"))
         scan = load_labeled(Path(meta["path"]))
         gs, gi = global_instances(scan.sem, scan.ins)
         for k, score in enumerate(a["raw_score"]):

@@ -18,12 +18,13 @@ def main(argv: list[str]) -> int:
     from app.editing import global_instances
     import pipeline.region as region
     from tests.proposal_replay import _shape, session_of
+    from pipeline.formats import read_arrays
     from tests.replay import apply_overrides
 
     folder, state, want = Path(argv[0]), argv[1], int(argv[2])
     apply_overrides(argv[3:])
     meta = json.loads((folder / f"{state}.json").read_text())
-    arrays = dict(np.load(folder / f"{state}.npz"))
+    arrays = read_arrays(folder / f"{state}.npz")
     scan, _, _, edges = _shape(meta["path"])
     gt_sem, gt_ins = global_instances(scan.sem, scan.ins)
     session = session_of(meta, arrays)

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.formats import read_arrays
 from tests.replay import apply_overrides
 
 BINS = (-1.0, 0.0, 0.3, 0.5, 0.7, 0.8, 0.9, 1.01)  # start IoU bins (-1: no proposal overlapping it)
@@ -194,7 +195,7 @@ def replay(folder: Path, min_stored: int, max_stored: int, scratch: bool, assign
         meta = json.loads(mpath.read_text())
         if not min_stored <= meta["stored"] <= max_stored or (only and only not in mpath.stem):
             continue
-        arrays = dict(np.load(mpath.with_suffix(".npz")))
+        arrays = read_arrays(mpath.with_suffix(".npz"))
         scan, _, _, edges = _shape(meta["path"])
         gt_sem, gt_ins = global_instances(scan.sem, scan.ins)
         rows = traced(session_of(meta, arrays), gt_sem, gt_ins, edges)

@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.formats import read_arrays
+
 MODULES = ("pipeline.region", "pipeline.region_graph", "pipeline.click_rules", "pipeline.borders", "pipeline.confidence", "app.editing", "app.annotator")
 VARIANT_KEYS = ("border_context", "border_spacing", "border_v", "border_per_u")
 
@@ -204,8 +206,7 @@ def load_fit_shapes(folder: Path, keys: list[str]) -> list:
 
     shapes = []
     for key in keys:
-        with np.load(folder / "fitshapes" / f"{key}.npz") as z:
-            a = {k: z[k] for k in z.files}
+        a = read_arrays(folder / "fitshapes" / f"{key}.npz")
         variants = {k: a[k] for k in VARIANT_KEYS if k in a} or None
         base = Scan(xyz=a["xyz"], rgb=a["rgb"], normal=a["normal"], sem=a["sem"], ins=a["ins"])
         shapes.append(StoredScan(**{f: getattr(base, f) for f in ("xyz", "rgb", "normal", "sem", "ins")},
@@ -229,8 +230,7 @@ class Replayer:
 
         if self._shape is None or self._shape[0] != meta["id"]:
             scan = load_labeled(Path(meta["file"]))
-            with np.load(self.folder / "shapes" / f"{meta['id']}.npz") as z:
-                a = {k: z[k] for k in z.files}
+            a = read_arrays(self.folder / "shapes" / f"{meta['id']}.npz")
             if bytes(a["xyz_digest"]).decode() != _digest(scan.xyz):
                 raise SystemExit(f"{meta['file']}: not the scan that was captured")
             count = sum(1 for k in a if k.startswith("labels"))
@@ -257,8 +257,7 @@ class Replayer:
         from pipeline.segmentation import Segmentation
 
         scan, levels, sp, gt, edges = self.shape(meta)
-        with np.load(self.folder / "sessions" / f"{meta['name']}.npz") as z:
-            a = {k: z[k] for k in z.files}
+        a = read_arrays(self.folder / "sessions" / f"{meta['name']}.npz")
         session = EditSession(scan, sp, parts=tuple(meta["parts"]))
         session.set_levels(levels)
         if meta["proposed"]:
