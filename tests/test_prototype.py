@@ -288,3 +288,20 @@ def test_moments_take_a_known_hull_and_sum_the_covariance_exactly():
     known = moments(replace(shape, normal=-shape.normal), sp, hull_points(shape))  # a variant with the same points
     np.testing.assert_array_equal(known.hull, m.hull)
     np.testing.assert_array_equal(known.normal, -m.normal)
+
+
+def test_balanced_weights_even_out_the_parts_and_leave_other_alone():
+    from pipeline.detectors.prototype import balanced
+
+    y = np.array([0, 0, 0, 1, 1, 1, 1, 2])  # other, a common part (4 rows), a rare one (1 row)
+    w = np.ones(8, np.float32)
+    out = balanced(y, w, power=1.0)
+    totals = np.bincount(y, weights=out)
+    assert totals[0] == 3.0  # "other" keeps its weight
+    assert np.isclose(totals[1], totals[2])  # the parts weigh alike
+    assert np.isclose(totals[1] + totals[2], 5.0)  # and together as much as before
+    half = np.bincount(y, weights=balanced(y, w, power=0.5))
+    assert totals[2] > half[2] > 1.0  # a smaller power moves them part of the way
+    assert np.array_equal(balanced(y, w, power=0.0), w)
+    one_part = np.array([0, 0, 1, 1, 1])
+    assert np.array_equal(balanced(one_part, np.ones(5, np.float32), power=1.0), np.ones(5, np.float32))
