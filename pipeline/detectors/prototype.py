@@ -550,22 +550,23 @@ def labeled_instances(prompt: Prompt, scene: Scene, parts: tuple[str, ...], keep
 
 # Part classes balanced in the dense model's fits on the store (MLP, kNN, LightGBM): each part's
 # rows reweighted by (the parts' mean total weight / its own total) ** BALANCE, the parts' sum
-# kept, "other" untouched. A part in few stored shapes (StorageFurniture: drawers
-# in 2 of 8, 6 instances against 15 doors) had been outvoted by its look-alike: 19,116 of 30,831
-# test drawer points were labeled door. Measured (`tests.robustness --kinds canonical`, dev split,
-# K=8, 3 seeds; mIoU / mAP50): off 58.5 / 50.4; 1.0 59.9 / 53.5 (drawer 12 -> 28, door 84 -> 79,
-# handle 61 -> 61); 2.0 60.3 / 53.6 (door 72, tabletop 86); at 1.0 K=1 51.9 -> 52.4, K=2 50.6 ->
-# 51.4, K=4 59.1 -> 59.5. On the val split (`partslip eval
-# --split val --shots 4 --seeds 0 1 2`, the dev training pools split again, no dev test shape):
-# off 52.2 / 47.3, 0.5 53.5 / 47.9, 1.0 55.9 / 47.5, 2.0 56.7 / 56.3. 1.0 is plain inverse-frequency
-# weighting (scikit-learn's class_weight="balanced"); 2.0 over-weights a rare part against its
-# neighbours (Table on val 58.9 -> 53.3). Balancing "other" as well (seed 0, K=8): 0.5 58.3, 1.0
-# 58.5; Bottle's lid, its only part, took body points (88 -> 82).
+# kept, "other" untouched. A part in few stored shapes (StorageFurniture: drawers in 2 of 8, 6
+# instances against 15 doors) had been outvoted by its look-alike: 19,116 of 30,831 test drawer
+# points were labeled door. Measured (`tests.robustness --kinds canonical`, dev split, K=8, 3
+# seeds; mIoU / mAP50): off 58.5 / 50.4; 1.0 59.9 / 53.5 (drawer 12 -> 28, door 84 -> 79, handle
+# 61 -> 61); 2.0 60.3 / 53.6 (door 72, tabletop 86); at 1.0 K=1 51.9 -> 52.4, K=2 50.6 -> 51.4,
+# K=4 59.1 -> 59.5. On the val split (`partslip eval --split val --shots 4 --seeds 0 1 2`, the dev
+# training pools split again, no dev test shape): off 52.2 / 47.3, 0.5 53.5 / 47.9, 1.0 55.9 /
+# 47.5, 2.0 56.7 / 56.3. 1.0 is plain inverse-frequency weighting (scikit-learn's
+# class_weight="balanced"); 2.0's lead is under one seed's spread and it over-weights a rare part
+# against its neighbours (Table on val 58.9 -> 53.3). All classes balanced, "other" too (seed 0,
+# K=8): 0.5 58.3, 1.0 58.5; Bottle's lid, its only part, took body points (88 -> 82).
 BALANCE = 1.0
 # The same for the sparse model (10k-point scans, K=8, 3 seeds; 10k mIoU was 55.9 before either):
-# at 1.0 the 10k row is 56.3 (-3.6 against canonical 59.9), at 0 56.7 (-3.2); at 0 with the sparse
-# transfer's share at 0.5 (SPARSE_TRANSFER) 56.6, with SPARSE_SHARE 0.35 56.6. Why the sparse
-# rows do not take it is not measured.
+# at 1.0 the 10k row is 56.3 (-3.6 against canonical 59.9), at 0 56.7 (-3.2). At 0, the sparse
+# transfer's share (ensemble.SPARSE_TRANSFER) 0.5 / 0.7 instead of 0.6 gave 56.6 / 56.5 and
+# SPARSE_SHARE 0.35 56.6; the transfer's votes balanced as well (seed 0) 57.0 -> 56.7. Why the
+# sparse rows do not take it is not measured.
 SPARSE_BALANCE = 0.0
 
 
