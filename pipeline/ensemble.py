@@ -91,6 +91,27 @@ TRANSFER_SHAPES = 2
 SPARSE_TRANSFER = 0.6
 SPARSE_TRANSFER_SHAPES = 8  # stored shapes kept as references for sparse scans (each costs 2 alignments a proposal)
 SPARSE_FIT_POINTS = 2048  # voting points each of those alignments is fitted on (`transfer._align`)
+# The trusted transfer's votes (past TRANSFER_SHAPES) with the parts balanced as the models' fits
+# are (`prototype.BALANCE`, `part_factors`), by the reference points' class counts: the stored
+# shapes' labels copied as they are had put most StorageFurniture drawers back to door on the
+# scans the transfer serves. Dev split K=8, 3 seeds: copies without normals 57.5 -> 58.2 (58.2 /
+# 58.6 / 57.9; -1.7 against canonical 59.9, was -2.4), 10k copies 56.7 -> 56.7 (56.7 / 56.8 / 56.6).
+TRANSFER_BALANCE = 1.0
+
+
+def part_factors(total: np.ndarray, power: float) -> np.ndarray:
+    """(C,) per-class factors that even out the parts' (classes 1..) total weights `total`:
+    (their mean / each one's) ** power, scaled so the parts' sum is kept; class 0 ("other") and
+    absent parts keep 1, and so does everything when fewer than two parts are present."""
+    total = np.asarray(total, np.float64)
+    factor = np.ones(len(total))
+    seen = total > 0
+    seen[:1] = False
+    if power <= 0 or seen.sum() < 2:
+        return factor
+    factor[seen] = (total[seen].mean() / total[seen]) ** power
+    factor[seen] *= total[seen].sum() / (factor[seen] * total[seen]).sum()
+    return factor
 
 # The transfer's share on a scan shrinks with AGREEMENT_POWER of its agreement with the descriptor
 # members there (the size-weighted share of superpoints where both pick the same class): a stored
@@ -134,6 +155,10 @@ def blend(t: dict[str, np.ndarray], probs: np.ndarray, xyz: np.ndarray, hull: np
     if (TRANSFER <= 0) if few else (SPARSE_TRANSFER <= 0 or not (estimated or is_sparse(len(sp.labels))) or "transfer_trust" not in t):
         return probs
     votes = _votes(refs, xyz, hull, sp, probs.shape[1], 0 if few else SPARSE_FIT_POINTS)
+    if not few and TRANSFER_BALANCE > 0:  # the trusted transfer's votes, parts balanced by their reference points
+        counts = np.bincount(refs.cls[refs.cls >= 0], minlength=votes.shape[1])[: votes.shape[1]].astype(np.float64)
+        votes = votes * part_factors(counts, TRANSFER_BALANCE)
+        votes = votes / np.maximum(votes.sum(axis=1, keepdims=True), 1e-12)
     known = votes.sum(axis=1, keepdims=True) > 0
     size = np.bincount(sp.labels, minlength=sp.count)
     if few:

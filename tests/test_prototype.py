@@ -305,3 +305,13 @@ def test_balanced_weights_even_out_the_parts_and_leave_other_alone():
     assert np.array_equal(balanced(y, w, power=0.0), w)
     one_part = np.array([0, 0, 1, 1, 1])
     assert np.array_equal(balanced(one_part, np.ones(5, np.float32), power=1.0), np.ones(5, np.float32))
+
+
+def test_part_factors_raise_a_rare_part_keep_other_and_a_lone_part():
+    from pipeline.ensemble import part_factors
+
+    f = part_factors(np.array([50.0, 4.0, 1.0, 0.0]), 1.0)  # other, a common part, a rare one, an absent one
+    assert f[0] == 1.0 and f[3] == 1.0
+    assert np.isclose(f[1] * 4.0, f[2] * 1.0)  # the two present parts weigh alike
+    assert np.isclose(f[1] * 4.0 + f[2] * 1.0, 5.0)  # their sum is kept
+    assert np.array_equal(part_factors(np.array([50.0, 4.0, 0.0]), 1.0), np.ones(3))  # one part: nothing to even out

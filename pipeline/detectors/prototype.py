@@ -565,8 +565,8 @@ BALANCE = 1.0
 # The same for the sparse model (10k-point scans, K=8, 3 seeds; 10k mIoU was 55.9 before either):
 # at 1.0 the 10k row is 56.3 (-3.6 against canonical 59.9), at 0 56.7 (-3.2). At 0, the sparse
 # transfer's share (ensemble.SPARSE_TRANSFER) 0.5 / 0.7 instead of 0.6 gave 56.6 / 56.5 and
-# SPARSE_SHARE 0.35 56.6; the transfer's votes balanced as well (seed 0) 57.0 -> 56.7. Why the
-# sparse rows do not take it is not measured.
+# SPARSE_SHARE 0.35 56.6; the transfer's votes balanced as well (ensemble.TRANSFER_BALANCE) 56.7.
+# Why the sparse rows do not take it is not measured.
 SPARSE_BALANCE = 0.0
 
 
@@ -575,14 +575,9 @@ def balanced(y: np.ndarray, w: np.ndarray, power: float | None = None) -> np.nda
     power = BALANCE if power is None else power
     if power <= 0 or not len(y):
         return w
-    total = np.bincount(y, weights=w).astype(np.float64)
-    seen = total > 0
-    seen[0] = False  # "other" keeps its weight
-    if seen.sum() < 2:
+    factor = ensemble.part_factors(np.bincount(y, weights=w), power)  # "other" keeps its weight
+    if np.all(factor == 1.0):
         return w
-    factor = np.ones_like(total)
-    factor[seen] = (total[seen].mean() / total[seen]) ** power
-    factor[seen] *= total[seen].sum() / (factor[seen] * total[seen]).sum()  # the parts' total weight is kept
     return (w * factor[y]).astype(w.dtype)
 
 
