@@ -57,6 +57,21 @@ def fit_gbm(x: np.ndarray, y: np.ndarray, w: np.ndarray, classes: int, seed: int
     return booster.model_to_string()
 
 
+def part_factors(total: np.ndarray, power: float) -> np.ndarray:
+    """(C,) per-class factors that even out the parts' (classes 1..) total weights `total`:
+    (their mean / each one's) ** power, scaled so the parts' sum is kept; class 0 ("other") and
+    absent parts keep 1, and so does everything when fewer than two parts are present."""
+    total = np.asarray(total, np.float64)
+    factor = np.ones(len(total))
+    seen = total > 0
+    seen[:1] = False
+    if power <= 0 or seen.sum() < 2:
+        return factor
+    factor[seen] = (total[seen].mean() / total[seen]) ** power
+    factor[seen] *= total[seen].sum() / (factor[seen] * total[seen]).sum()
+    return factor
+
+
 @lru_cache(maxsize=8)
 def _booster(text: str, digest: str):
     import lightgbm as lgb
@@ -97,21 +112,6 @@ SPARSE_FIT_POINTS = 2048  # voting points each of those alignments is fitted on 
 # scans the transfer serves. Dev split K=8, 3 seeds: copies without normals 57.5 -> 58.2 (58.2 /
 # 58.6 / 57.9; -1.7 against canonical 59.9, was -2.4), 10k copies 56.7 -> 56.7 (56.7 / 56.8 / 56.6).
 TRANSFER_BALANCE = 1.0
-
-
-def part_factors(total: np.ndarray, power: float) -> np.ndarray:
-    """(C,) per-class factors that even out the parts' (classes 1..) total weights `total`:
-    (their mean / each one's) ** power, scaled so the parts' sum is kept; class 0 ("other") and
-    absent parts keep 1, and so does everything when fewer than two parts are present."""
-    total = np.asarray(total, np.float64)
-    factor = np.ones(len(total))
-    seen = total > 0
-    seen[:1] = False
-    if power <= 0 or seen.sum() < 2:
-        return factor
-    factor[seen] = (total[seen].mean() / total[seen]) ** power
-    factor[seen] *= total[seen].sum() / (factor[seen] * total[seen]).sum()
-    return factor
 
 # The transfer's share on a scan shrinks with AGREEMENT_POWER of its agreement with the descriptor
 # members there (the size-weighted share of superpoints where both pick the same class): a stored
