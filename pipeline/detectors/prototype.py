@@ -23,6 +23,7 @@ import hashlib
 import os
 import time
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Sequence
 
@@ -588,6 +589,14 @@ def balanced(y: np.ndarray, w: np.ndarray, power: float | None = None) -> np.nda
     return (w * factor[y]).astype(w.dtype)
 
 
+# The tune's fits that need nothing of the MLP's (`_side_fits`: LightGBM, the sparse model, the
+# label transfer's references, the border model) run on a second thread while the MLP fits: each
+# is single-threaded and seeded, and numpy's matmuls and LightGBM release the GIL, so the prompt is
+# the same bit for bit (tests/test_prototype_side_thread.py) and a 2-core machine tunes in about
+# the MLP's time. False: one after the other, as before.
+SIDE_THREAD = True
+
+
 @dataclass(frozen=True)
 class PrototypeDetector:
     spec: str = SPEC
@@ -627,8 +636,12 @@ class PrototypeDetector:
         if progress:
             progress(0.8, f"fitting the classifier on {len(x)} superpoints")
         start = time.perf_counter()
-        with _one_blas_thread():
-            tensors, losses = self._fit(x, y, w, len(parts) + 1, progress)
+        stored = [(sh.xyz, _remap(sh, parts), sh.ins, getattr(sh, "confirmed", None)) for sh in labeled]
+        classes = len(parts) + 1
+        with _one_blas_thread(), ThreadPoolExecutor(max_workers=1) as pool:  # SIDE_THREAD
+            side = pool.submit(self._side_fits, samples, x, y, w, classes, labeled, stored) if SIDE_THREAD else None
+            tensors, losses = self._fit(x, y, w, classes, progress)
+            references, gbm, sparse, border_meta = side.result() if side is not None else self._side_fits(samples, x, y, w, classes, labeled, stored)
         ex, ey = (np.concatenate(a) for a in list(zip(*samples))[4:6])
         keep = np.random.default_rng(self.seed).permutation(len(ey))[:EDGE_ROWS]
         ex, ey = ex[keep], ey[keep]
@@ -638,19 +651,13 @@ class PrototypeDetector:
             tensors.update({f"edge_{k}": v for k, v in edge.items()})
             sizes = [typical_sizes(_remap(sh, parts), np.asarray(sh.ins), len(parts)) for sh in labeled]
             tensors["least"] = np.array([LEAST * min((f for s in sizes for f in s[j]), default=0.0) for j in range(len(parts))], np.float32)
-        stored = [(sh.xyz, _remap(sh, parts), sh.ins, getattr(sh, "confirmed", None)) for sh in labeled]
-        if len(labeled) <= TRANSFER_SHAPES:
-            tensors.update(shape_references(stored, self.seed))
-        elif ensemble.SPARSE_TRANSFER > 0:  # for sparse scans and scans without normals only (pipeline.ensemble.SPARSE_TRANSFER)
-            tensors.update(sparse_references(stored[: ensemble.SPARSE_TRANSFER_SHAPES], len(parts) + 1, self.seed))
+        tensors.update(references)
         tensors["size_min"] = smallest_instances([(_remap(sh, parts), sh.ins) for sh in labeled], len(parts))
         tensors.update(fit_knn((x - tensors["mean"]) / tensors["std"], y, w, self.seed))
-        gbm = fit_gbm(x, y, w, len(parts) + 1, self.seed)
         rows = np.random.default_rng(self.seed).permutation(len(x))[:ORIENT_ROWS]
         tensors["orient_x"] = ((x[rows][:, ORIENT_COLUMNS] - tensors["mean"][ORIENT_COLUMNS]) / tensors["std"][ORIENT_COLUMNS]).astype(np.float32)
         tensors["axes"] = np.stack([a[3] for a in samples[:4]]).astype(np.float32)
         tensors["facing"] = np.concatenate([a[6] for a in samples]).astype(np.float32)
-        sparse = self._sparse_model(samples, len(parts) + 1, labeled) if self.sparse else None
         if sparse is not None:
             tensors.update({f"{SPARSE_PREFIX}{k}": v for k, v in sparse.items()})
         if progress:
@@ -668,10 +675,27 @@ class PrototypeDetector:
         }
         if gbm:
             meta["gbm"] = gbm
+        meta.update(border_meta)  # pipeline.borders: instance borders learned from the store
+        return Prompt(tensors=tensors, meta=meta)
+
+    def _side_fits(
+        self, samples: Sequence[tuple[np.ndarray, ...]], x: np.ndarray, y: np.ndarray, w: np.ndarray, classes: int,
+        labeled: Sequence[Scan], stored: list,
+    ) -> tuple[dict[str, np.ndarray], str | None, dict[str, np.ndarray] | None, dict]:
+        """What a tune fits that needs nothing of the MLP's fit, so it can run beside it
+        (SIDE_THREAD): the label transfer's references, LightGBM, the sparse model and the border
+        model (pipeline.borders)."""
         from pipeline import borders
 
-        meta.update(borders.prompt_meta(labeled, self.seed))  # pipeline.borders: instance borders learned from the store
-        return Prompt(tensors=tensors, meta=meta)
+        if len(labeled) <= TRANSFER_SHAPES:
+            references = shape_references(stored, self.seed)
+        elif ensemble.SPARSE_TRANSFER > 0:  # for sparse scans and scans without normals only (pipeline.ensemble.SPARSE_TRANSFER)
+            references = sparse_references(stored[: ensemble.SPARSE_TRANSFER_SHAPES], classes, self.seed)
+        else:
+            references = {}
+        gbm = fit_gbm(x, y, w, classes, self.seed)
+        sparse = self._sparse_model(samples, classes, labeled) if self.sparse else None
+        return references, gbm, sparse, borders.prompt_meta(labeled, self.seed)
 
     def _sparse_model(self, samples: Sequence[tuple[np.ndarray, ...]], classes: int, labeled: Sequence[Scan]) -> dict[str, np.ndarray] | None:
         """The sparse model's tensors (an MLP of SPARSE_EPOCHS epochs and kNN rows; its LightGBM is
