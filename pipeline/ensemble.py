@@ -104,6 +104,15 @@ TRANSFER_SHAPES = 2
 # the members pick (`trusted_share`; pipeline/features.py has the 10k and no-normals measurements,
 # s11k10 / s12k10).
 SPARSE_TRANSFER = 0.6
+# True: dense scans with a file's normals take the same trusted transfer (past TRANSFER_SHAPES),
+# as sparse ones do. Dev split, K=8, canonical test shapes (`python -m tests.robustness --kinds
+# canonical`, mIoU / mAP50): 59.97 / 53.5 -> 60.9 / 54.1 on seed 0, 59.8 / 53.5 -> 61.1 / 53.1 on
+# seeds 1 2 (mean 59.9 -> 61.0; StorageFurniture drawer 27 -> 30, handle 61 -> 65, Bottle's lid
+# 88 -> 89, Table's legs 44 -> 45). The copies without normals and the 10k copies took it already,
+# so they stay as they were and their losses against canonical grow by as much (10k -2.8 -> -4.0).
+# Cost: a 50k-point scan's first proposal with a new prompt also aligns it to 8 stored shapes and
+# their mirrors (pipeline.transfer.ALIGN_THREADS); later ones reuse the votes (`_votes`).
+DENSE_TRANSFER = True
 SPARSE_TRANSFER_SHAPES = 8  # stored shapes kept as references for sparse scans (each costs 2 alignments a proposal)
 SPARSE_FIT_POINTS = 2048  # voting points each of those alignments is fitted on (`transfer._align`)
 # The trusted transfer's votes (past TRANSFER_SHAPES) with the parts balanced as the models' fits
@@ -152,7 +161,7 @@ def blend(t: dict[str, np.ndarray], probs: np.ndarray, xyz: np.ndarray, hull: np
     if refs is None:
         return probs
     few = "transfer_sparse" not in t and len(refs.start) - 1 <= TRANSFER_SHAPES
-    if (TRANSFER <= 0) if few else (SPARSE_TRANSFER <= 0 or not (estimated or is_sparse(len(sp.labels))) or "transfer_trust" not in t):
+    if (TRANSFER <= 0) if few else (SPARSE_TRANSFER <= 0 or not (DENSE_TRANSFER or estimated or is_sparse(len(sp.labels))) or "transfer_trust" not in t):
         return probs
     votes = _votes(refs, xyz, hull, sp, probs.shape[1], 0 if few else SPARSE_FIT_POINTS)
     if not few and TRANSFER_BALANCE > 0:  # the trusted transfer's votes, parts balanced by their reference points

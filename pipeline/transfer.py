@@ -20,6 +20,7 @@ Own code over scipy's cKDTree: a few thousand points per shape need no registrat
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -29,6 +30,10 @@ from scipy.spatial import cKDTree
 REF_POINTS = 2048  # points kept per stored shape (in the prompt)
 PER_SUPERPOINT = 12  # points of each scan superpoint that vote
 ICP_STEPS = 4
+# Threads the alignments of one transfer run on (cKDTree's queries release the GIL): a 50k-point
+# scan's 16 alignments against 8 stored shapes took 0.20 s alone (`partslip bench detect`'s
+# first proposal). 1: one after the other.
+ALIGN_THREADS = 2
 TEMPERATURE = 0.02  # chamfer distance (box-normalized units) that costs a shape a factor e of its vote
 BANDWIDTH = 0.08  # distance at which a point's vote falls to exp(-1/2)
 
@@ -157,18 +162,23 @@ def transfer(
     `fit`: each alignment fitted on at most that many voting points (`_align`)."""
     pts = voters(labels, count)
     q = box_normalized(np.asarray(xyz, np.float64)[pts], np.asarray(hull, np.float64))
-    near, dist, cost = [], [], []
-    for r in range(len(refs.start) - 1):
+
+    def one(job: tuple[int, float]) -> tuple[np.ndarray, np.ndarray, float]:
+        r, flip = job
         lo, hi = refs.start[r], refs.start[r + 1]
-        ref = refs.xyz[lo:hi].astype(np.float64)
-        for flip in (1.0, -1.0) if mirror else (1.0,):
-            target = ref * np.array([flip, 1.0, 1.0])
-            tree = cKDTree(target)
-            moved, chamfer = _align(q, target, tree, fit)
-            d, nn = tree.query(moved)
-            near.append(nn + lo)
-            dist.append(d)
-            cost.append(chamfer)
+        target = refs.xyz[lo:hi].astype(np.float64) * np.array([flip, 1.0, 1.0])
+        tree = cKDTree(target)
+        moved, chamfer = _align(q, target, tree, fit)
+        d, nn = tree.query(moved)
+        return nn + lo, d, chamfer
+
+    jobs = [(r, flip) for r in range(len(refs.start) - 1) for flip in ((1.0, -1.0) if mirror else (1.0,))]
+    if ALIGN_THREADS > 1 and len(jobs) > 1:  # each alignment is independent: the same votes, in order
+        with ThreadPoolExecutor(max_workers=ALIGN_THREADS) as pool:
+            fits = list(pool.map(one, jobs))
+    else:
+        fits = [one(job) for job in jobs]
+    near, dist, cost = (list(a) for a in zip(*fits)) if fits else ([], [], [])
     cost = np.asarray(cost)
     w = np.exp(-(cost - cost.min()) / TEMPERATURE)
     w /= w.sum()

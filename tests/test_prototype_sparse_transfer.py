@@ -57,8 +57,12 @@ def test_sparse_scans_take_the_transfer_where_the_members_predict_a_trusted_clas
     out = ensemble.blend(flipped, probs, xyz, xyz, sp)
     assert (out[top].argmax(axis=1) == 1).mean() > 0.9
     assert np.array_equal(out[~top & (cls == 0)].argmax(axis=1), probs[~top & (cls == 0)].argmax(axis=1))
-    # a dense scan never sees the references of a store past TRANSFER_SHAPES shapes ...
+    # a dense scan takes them too (DENSE_TRANSFER) ...
     monkeypatch.setattr(superpoints, "is_sparse", lambda n, dense_points=0: False)
+    monkeypatch.setattr(ensemble, "DENSE_TRANSFER", True)
+    assert (ensemble.blend(flipped, probs, xyz, xyz, sp)[top].argmax(axis=1) == 1).mean() > 0.9
+    # ... and without it never sees the references of a store past TRANSFER_SHAPES shapes ...
+    monkeypatch.setattr(ensemble, "DENSE_TRANSFER", False)
     assert ensemble.blend(flipped, probs, xyz, xyz, sp) is probs
     # ... unless its normals were estimated (the transfer reads no normals)
     assert (ensemble.blend(flipped, probs, xyz, xyz, sp, estimated=True)[top].argmax(axis=1) == 1).mean() > 0.9

@@ -130,3 +130,20 @@ def test_contact_is_weak_across_a_seam_and_strong_within_a_part():
     within = door & (key[e[:, 0]] == key[e[:, 1]])
     assert within.any() and across.any() and strength.shape == (len(e),) and ((strength >= 0) & (strength <= 1)).all()
     assert np.median(strength[across]) < np.median(strength[within])
+
+
+def test_the_alignments_on_threads_give_the_votes_one_after_the_other(monkeypatch):
+    import pipeline.transfer as T
+
+    shapes = [generate("Chair", seed=s, points=3000) for s in range(4)]
+    refs = T.from_tensors(T.shape_references([(s.xyz, s.sem, s.ins, None) for s in shapes[:3]], 0))
+    scan = shapes[3]
+    labels = np.arange(scan.n, dtype=np.int64) // 30
+    count = int(labels.max()) + 1
+    monkeypatch.setattr(T, "ALIGN_THREADS", 2)
+    two = T.transfer(refs, scan.xyz, scan.xyz, labels, count, int(scan.sem.max()) + 2)
+    monkeypatch.setattr(T, "ALIGN_THREADS", 1)
+    one = T.transfer(refs, scan.xyz, scan.xyz, labels, count, int(scan.sem.max()) + 2)
+    assert len(one.weight) == 6 and one.votes.sum() > 0
+    for a, b in ((one.votes, two.votes), (one.nearest, two.nearest), (one.weight, two.weight), (one.points, two.points)):
+        assert a.tobytes() == b.tobytes()
