@@ -99,8 +99,8 @@ MEMBERS = (1.0, 1.0, 1.0)
 TRANSFER = 0.3
 TRANSFER_SHAPES = 2
 # Past TRANSFER_SHAPES, scans under superpoints.DENSE_POINTS points and scans whose normals were
-# estimated (superpoints.normals_estimated: the transfer reads no normals) still take the transfer
-# from up to SPARSE_TRANSFER_SHAPES stored shapes, at SPARSE_TRANSFER times the trust of the class
+# estimated (superpoints.normals_estimated: the transfer reads no normals) still take the transfer,
+# and since DENSE_TRANSFER every other scan too, from up to SPARSE_TRANSFER_SHAPES stored shapes, at SPARSE_TRANSFER times the trust of the class
 # the members pick (`trusted_share`; pipeline/features.py has the 10k and no-normals measurements,
 # s11k10 / s12k10).
 SPARSE_TRANSFER = 0.6
@@ -110,8 +110,12 @@ SPARSE_TRANSFER = 0.6
 # seeds 1 2 (mean 59.9 -> 61.0; StorageFurniture drawer 27 -> 30, handle 61 -> 65, Bottle's lid
 # 88 -> 89, Table's legs 44 -> 45). The copies without normals and the 10k copies took it already,
 # so they stay as they were and their losses against canonical grow by as much (10k -2.8 -> -4.0).
+# K=4 (10 categories, 3 seeds) 59.5 / 54.1 -> 61.3 / 55.4; the val split (`partslip eval --split
+# val --shots 4 --seeds 0 1 2`, no dev test shape) 55.9 / 47.5 -> 59.0 / 52.1; z-up and rotated
+# copies (seed 0) 59.7 each, -1.2 against canonical. K=1 and K=2 stores never take this path.
 # Cost: a 50k-point scan's first proposal with a new prompt also aligns it to 8 stored shapes and
-# their mirrors (pipeline.transfer.ALIGN_THREADS); later ones reuse the votes (`_votes`).
+# their mirrors, 0.2-0.3 s on 2 threads (pipeline.transfer.ALIGN_THREADS); later ones reuse the
+# votes (`_votes`). False: dense scans with a file's normals never see these references.
 DENSE_TRANSFER = True
 SPARSE_TRANSFER_SHAPES = 8  # stored shapes kept as references for sparse scans (each costs 2 alignments a proposal)
 SPARSE_FIT_POINTS = 2048  # voting points each of those alignments is fitted on (`transfer._align`)
@@ -151,8 +155,9 @@ def members(t: dict[str, np.ndarray], meta: dict, mlp: np.ndarray, x: np.ndarray
 
 def blend(t: dict[str, np.ndarray], probs: np.ndarray, xyz: np.ndarray, hull: np.ndarray, sp, estimated: bool = False) -> np.ndarray:
     """`probs` averaged with the label transfer's votes when the prompt has references: weight
-    TRANSFER while the store held at most TRANSFER_SHAPES shapes, and past that on sparse scans
-    and scans whose normals were `estimated` only, per superpoint (`trusted_share`); xyz and hull
+    TRANSFER while the store held at most TRANSFER_SHAPES shapes, and past that per superpoint
+    (`trusted_share`) on every scan (DENSE_TRANSFER; else on sparse scans and scans whose normals
+    were `estimated` only); xyz and hull
     already in the stored shapes' frame."""
     from pipeline.superpoints import is_sparse
     from pipeline.transfer import from_tensors

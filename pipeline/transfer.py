@@ -88,8 +88,8 @@ def shape_references(shapes: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray |
 
 def sparse_references(shapes: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]], classes: int, seed: int = 0) -> dict[str, np.ndarray]:
     """`shape_references` for sparse scans and scans without normals only (a store past the
-    few-shot sizes, pipeline.ensemble.SPARSE_TRANSFER): also each class's `leave_one_out` trust,
-    and the flag that keeps them off dense scans with a file's normals."""
+    few-shot sizes, pipeline.ensemble.SPARSE_TRANSFER; dense scans too with DENSE_TRANSFER): also
+    each class's `leave_one_out` trust, and the flag that tells them from the few-shot references."""
     t = shape_references(shapes, seed)
     trust = leave_one_out(from_tensors(t), classes)
     return {**t, "transfer_sparse": np.ones(1, np.int8), "transfer_trust": trust.astype(np.float32)}
