@@ -83,7 +83,10 @@ def one_thread() -> None:
         os.environ[var] = "1"
     import torch
 
+    from pipeline import transfer
+
     torch.set_num_threads(1)
+    transfer.ALIGN_THREADS = 1  # the label transfer's alignments too: the pool's processes fill the cores
 
 
 _DETECTORS: dict[str, object] = {}

@@ -99,24 +99,27 @@ MEMBERS = (1.0, 1.0, 1.0)
 TRANSFER = 0.3
 TRANSFER_SHAPES = 2
 # Past TRANSFER_SHAPES, scans under superpoints.DENSE_POINTS points and scans whose normals were
-# estimated (superpoints.normals_estimated: the transfer reads no normals) still take the transfer,
-# and since DENSE_TRANSFER every other scan too, from up to SPARSE_TRANSFER_SHAPES stored shapes, at SPARSE_TRANSFER times the trust of the class
-# the members pick (`trusted_share`; pipeline/features.py has the 10k and no-normals measurements,
-# s11k10 / s12k10).
+# estimated (superpoints.normals_estimated: the transfer reads no normals) still take the transfer
+# (with DENSE_TRANSFER every other scan too) from up to SPARSE_TRANSFER_SHAPES stored shapes, at
+# SPARSE_TRANSFER times the trust of the class the members pick (`trusted_share`;
+# pipeline/features.py has the 10k and no-normals measurements, s11k10 / s12k10).
 SPARSE_TRANSFER = 0.6
-# True: dense scans with a file's normals take the same trusted transfer (past TRANSFER_SHAPES),
-# as sparse ones do. Dev split, K=8, canonical test shapes (`python -m tests.robustness --kinds
-# canonical`, mIoU / mAP50): 59.97 / 53.5 -> 60.9 / 54.1 on seed 0, 59.8 / 53.5 -> 61.1 / 53.1 on
-# seeds 1 2 (mean 59.9 -> 61.0; StorageFurniture drawer 27 -> 30, handle 61 -> 65, Bottle's lid
-# 88 -> 89, Table's legs 44 -> 45). The copies without normals and the 10k copies took it already,
-# so they stay as they were and their losses against canonical grow by as much (10k -2.8 -> -4.0).
-# K=4 (10 categories, 3 seeds) 59.5 / 54.1 -> 61.3 / 55.4; the val split (`partslip eval --split
-# val --shots 4 --seeds 0 1 2`, no dev test shape) 55.9 / 47.5 -> 59.0 / 52.1; z-up and rotated
-# copies (seed 0) 59.7 each, -1.2 against canonical. K=1 and K=2 stores never take this path.
-# Cost: a 50k-point scan's first proposal with a new prompt also aligns it to 8 stored shapes and
-# their mirrors, 0.2-0.3 s on 2 threads (pipeline.transfer.ALIGN_THREADS); later ones reuse the
-# votes (`_votes`). False: dense scans with a file's normals never see these references.
-DENSE_TRANSFER = True
+# True: dense scans with a file's normals take the same trusted transfer past TRANSFER_SHAPES.
+# Off: it labels better but saves no clicks. Dev split, K=8, canonical test shapes (`python -m
+# tests.robustness --kinds canonical`, mIoU / mAP50): 60.0 / 53.5 -> 60.9 / 54.1 on seed 0,
+# 59.8 / 53.5 -> 61.1 / 53.1 on seeds 1 2 (mean 59.9 -> 61.0; StorageFurniture drawer 27 -> 30,
+# handle 61 -> 65). K=4 (10 categories, 3 seeds) 59.5 / 54.1 -> 61.3 / 55.4; the val split
+# (`partslip eval --split val --shots 4 --seeds 0 1 2`, no dev test shape) 55.9 / 47.5 -> 59.0 /
+# 52.1; z-up and rotated copies (seed 0) 59.7 each. K=1 and K=2 stores never take this path, and
+# the 10k and no-normals copies take it already, so their losses against canonical would grow to
+# 4.0 and 2.8 (from 2.8 and 1.7). But `partslip simulate` (`python -m tests.acceptance run`, 5
+# orders of five categories) gave 4.40 -> 4.47 clicks per part instance once 4+ shapes are stored
+# (StorageFurniture 4.36 -> 4.44, Refrigerator 5.24 -> 5.84, Table 6.79 -> 6.71, Bottle 2.35 ->
+# 2.13, Oven 3.26 -> 3.26): the instances the clicks fix are no better (mAP50 53.5 -> 53.4). Cost:
+# a 50k-point scan's first proposal with a new prompt aligns it to 8 stored shapes and their
+# mirrors, 0.2-0.3 s more on 2 threads (pipeline.transfer.ALIGN_THREADS); later ones reuse the
+# votes (`_votes`).
+DENSE_TRANSFER = False
 SPARSE_TRANSFER_SHAPES = 8  # stored shapes kept as references for sparse scans (each costs 2 alignments a proposal)
 SPARSE_FIT_POINTS = 2048  # voting points each of those alignments is fitted on (`transfer._align`)
 # The trusted transfer's votes (past TRANSFER_SHAPES) with the parts balanced as the models' fits
@@ -155,10 +158,9 @@ def members(t: dict[str, np.ndarray], meta: dict, mlp: np.ndarray, x: np.ndarray
 
 def blend(t: dict[str, np.ndarray], probs: np.ndarray, xyz: np.ndarray, hull: np.ndarray, sp, estimated: bool = False) -> np.ndarray:
     """`probs` averaged with the label transfer's votes when the prompt has references: weight
-    TRANSFER while the store held at most TRANSFER_SHAPES shapes, and past that per superpoint
-    (`trusted_share`) on every scan (DENSE_TRANSFER; else on sparse scans and scans whose normals
-    were `estimated` only); xyz and hull
-    already in the stored shapes' frame."""
+    TRANSFER while the store held at most TRANSFER_SHAPES shapes, and past that on sparse scans
+    and scans whose normals were `estimated` (every scan with DENSE_TRANSFER), per superpoint
+    (`trusted_share`); xyz and hull already in the stored shapes' frame."""
     from pipeline.superpoints import is_sparse
     from pipeline.transfer import from_tensors
 

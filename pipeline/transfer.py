@@ -30,9 +30,10 @@ from scipy.spatial import cKDTree
 REF_POINTS = 2048  # points kept per stored shape (in the prompt)
 PER_SUPERPOINT = 12  # points of each scan superpoint that vote
 ICP_STEPS = 4
-# Threads the alignments of one transfer run on (cKDTree's queries release the GIL): a 50k-point
-# scan's 16 alignments against 8 stored shapes took 0.20 s alone (`partslip bench detect`'s
-# first proposal). 1: one after the other.
+# Threads the alignments of one transfer run on (cKDTree's queries release the GIL): the proposal
+# of a 50k-point scan that aligns it to 8 stored shapes and their mirrors took 0.47 s with one and
+# 0.32 s with two (busy machine, interleaved). The votes are the same either way. 1: one after
+# the other (the batch workers: pipeline.batch.one_thread).
 ALIGN_THREADS = 2
 TEMPERATURE = 0.02  # chamfer distance (box-normalized units) that costs a shape a factor e of its vote
 BANDWIDTH = 0.08  # distance at which a point's vote falls to exp(-1/2)
