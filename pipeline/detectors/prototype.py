@@ -434,7 +434,8 @@ SPARSE_PREFIX = "sparse_"  # the sparse model's tensors in the prompt (its Light
 # SPARSE_BALANCE), 10k row, seed 0: share 0.35 56.6, 0.5 56.7, 0.65 56.9, 0.8 56.9, 1 (the sparse
 # model alone) 56.7; 0.7 over seeds 0 1 2: 56.7 -> 57.0 (-2.8 against canonical 59.9, was -3.2;
 # StorageFurniture's door 79 -> 81 and handle 56 -> 58); with it, sparse scans smoothed at weight 1
-# (SMOOTH) 57.0 too, 0.25 56.1 (seed 0). Dense scans never see this share.
+# (SMOOTH) 57.0 too (at share 0.5, seed 0: 56.8 at weight 1, 56.1 at 0.25). Dense scans never see
+# this share.
 SPARSE_SHARE = 0.7
 SPARSE_EPOCHS = 100  # the sparse MLP's epochs (the first model's: 300)
 # Rows the sparse model is fitted on at most (a seeded sample): 16 StorageFurniture shapes give
@@ -572,9 +573,9 @@ BALANCE = 1.0
 # at 1.0 the 10k row is 56.3 (-3.6 against canonical 59.9), at 0 56.7 (-3.2). At 0, the sparse
 # transfer's share (ensemble.SPARSE_TRANSFER) 0.5 / 0.7 instead of 0.6 gave 56.6 / 56.5 and
 # SPARSE_SHARE 0.35 56.6; the transfer's votes balanced as well (ensemble.TRANSFER_BALANCE) 56.7
-# (all at SPARSE_SHARE 0.5, since 0.7: see there). With SPARSE_SHARE 0.7 (seed 0): 0.5 56.3, at 0
-# its SPARSE_EPOCHS 200 56.2 and the alignments on 4096 voters (ensemble.SPARSE_FIT_POINTS) 56.7,
-# as on 2048. Why the sparse rows do not take the balance is not measured.
+# (all at SPARSE_SHARE 0.5, since 0.7: see there). Also at SPARSE_SHARE 0.5 (seed 0): 0.5 56.3,
+# at 0 its SPARSE_EPOCHS 200 56.2 and the alignments on 4096 voters (ensemble.SPARSE_FIT_POINTS)
+# 56.7, as on 2048. Why the sparse rows do not take the balance is not measured.
 SPARSE_BALANCE = 0.0
 
 
