@@ -179,7 +179,7 @@ def transfer(
             fits = list(pool.map(one, jobs))
     else:
         fits = [one(job) for job in jobs]
-    near, dist, cost = (list(a) for a in zip(*fits)) if fits else ([], [], [])
+    near, dist, cost = zip(*fits)
     cost = np.asarray(cost)
     w = np.exp(-(cost - cost.min()) / TEMPERATURE)
     w /= w.sum()

@@ -25,6 +25,7 @@ import time
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
+from functools import partial
 from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
@@ -639,10 +640,11 @@ class PrototypeDetector:
         start = time.perf_counter()
         stored = [(sh.xyz, _remap(sh, parts), sh.ins, getattr(sh, "confirmed", None)) for sh in labeled]
         classes = len(parts) + 1
+        side_fits = partial(self._side_fits, samples, x, y, w, classes, labeled, stored)
         with _one_blas_thread(), ThreadPoolExecutor(max_workers=1) as pool:  # SIDE_THREAD
-            side = pool.submit(self._side_fits, samples, x, y, w, classes, labeled, stored) if SIDE_THREAD else None
+            side = pool.submit(side_fits) if SIDE_THREAD else None
             tensors, losses = self._fit(x, y, w, classes, progress)
-            references, gbm, sparse, border_meta = side.result() if side is not None else self._side_fits(samples, x, y, w, classes, labeled, stored)
+            references, gbm, sparse, border_meta = side.result() if side is not None else side_fits()
         ex, ey = (np.concatenate(a) for a in list(zip(*samples))[4:6])
         keep = np.random.default_rng(self.seed).permutation(len(ey))[:EDGE_ROWS]
         ex, ey = ex[keep], ey[keep]
