@@ -7,7 +7,7 @@
 the same orders, `app.commands.simulate_region.simulate_regions` into an empty store per order)
 and, by wrapping `app.annotator.annotate_regions` and `pipeline.borders.prompt_meta` (no product
 code changes), writes every store session's start state under DIR/C: the proposal (sem, ins), the
-detector's probabilities, the border model text, the superpoint levels of each shape, the clicks
+detector's probabilities, the border model text, the store's instance sizes (region.SIZE_TOL), the superpoint levels of each shape, the clicks
 the session took, and each border model's fit inputs (the stored shapes as the tune saw them, so a
 model can be fitted again with other `borders.*` constants). npz and json only. From-nothing
 labelings (`scratch_clicks`) are skipped unless `--scratch`: they do not depend on the store.
@@ -131,6 +131,7 @@ def capture(args: argparse.Namespace) -> int:
         if session.probabilities is not None:
             arrays["probabilities"] = session.probabilities
         np.savez_compressed(out / "sessions" / f"{name}.npz", **arrays)
+        sizes = dict(session.sizes)  # the store's instance shares Propose handed over (region.SIZE_TOL)
         t0 = time.process_time()
         result = original_annotate(session, gt_sem, gt_ins, edges, *rest, **kw)
         meta = {
@@ -140,6 +141,7 @@ def capture(args: argparse.Namespace) -> int:
             "model_shapes": len(fits[digest]["shapes"]) if digest in fits else 0,
             "clicks": int(result.clicks), "instance_clicks": [int(c) for c in result.instance_clicks],
             "instances": int(gt_ins.max() + 1), "cpu_s": round(time.process_time() - t0, 2),
+            "sizes": {str(k): [float(f) for f in v] for k, v in sizes.items()},
         }
         _write_json(out / "sessions" / f"{name}.json", meta)
         sessions.append(meta)
@@ -268,6 +270,7 @@ class Replayer:
             session.set_segmentation(Segmentation(a["sem"], ins, part, np.ones(count, np.float32), tuple(meta["parts"])))
             session.set_probabilities(a.get("probabilities"))
             session.set_borders(self.model(meta["model"]))
+            session.set_sizes({int(k): np.asarray(v, np.float64) for k, v in meta.get("sizes", {}).items()})
         if not (np.array_equal(session.sem, a["sem"]) and np.array_equal(session.ins, a["ins"]) and np.array_equal(session.confirmed, a["confirmed"])):
             raise SystemExit(f"{meta['name']}: the rebuilt session's labels differ from the capture")
         return session, gt, edges
