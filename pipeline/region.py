@@ -79,6 +79,7 @@ RINGS = 6  # point-level refinement reaches this many kNN hops from the atom-lev
 SIZE_TOL = 2.0  # a first click's region within this factor of a stored instance of its part is the right size
 SIZE_OUT = 0.2  # ... and a region of another size counts this share of its stable prices
 SIZE_LEVELS = True  # ... and where the coarsest fitting level offers none of the right size, the next finer ones are tried
+SIZE_AGREE = 2  # ... and of at least this many of them where more are stored (a lone stray door of 0.28% beside two of 20-26%)
 SIZE_COMMON = 0.1  # ... the right size: that of at least this share of the part's stored instances (not a stray fragment's)
 
 
@@ -290,11 +291,18 @@ def _most_stable(lv: Level, pos_sp, neg_sp, grow, keep, solve, prices, sizes=Non
 
 def _fits(share: float, sizes: np.ndarray) -> bool:
     """Whether `share` lies within SIZE_TOL of at least SIZE_COMMON of the stored instance shares
-    `sizes` (one per stored instance): a user's store holds stray fragments, and the ground truth
-    odd ones (a 0.25% door beside 26% doors), whose size alone says little. On a sampled graph
-    (a large scan) shares are of the graph's nodes, a voxel sample: about shares of the surface."""
+    `sizes` (one per stored instance), and of at least SIZE_AGREE of them where more are stored: a
+    user's store holds stray fragments, and the ground truth odd ones (a 0.25% door beside 26%
+    doors), whose size alone says little. Where few are stored, SIZE_COMMON alone let a lone
+    stray pass (one door of three is a third of them): Refrigerator_10905's first click took a
+    185-point region for its 16,304-point door, which then took 19 clicks (5 with SIZE_AGREE).
+    On a sampled graph (a large scan) shares are of the graph's nodes, a voxel sample: about
+    shares of the surface."""
     sizes = np.asarray(sizes, np.float64)
-    return bool(np.mean((share <= sizes * SIZE_TOL) & (share * SIZE_TOL >= sizes)) >= SIZE_COMMON) if len(sizes) else False
+    if not len(sizes):
+        return False
+    near = (share <= sizes * SIZE_TOL) & (share * SIZE_TOL >= sizes)
+    return bool(near.mean() >= SIZE_COMMON and near.sum() >= max(1, min(SIZE_AGREE, len(sizes) - 1)))
 
 
 def _cut_solve(lv: Level, pos_sp, neg_sp, price: np.ndarray) -> np.ndarray:

@@ -258,6 +258,7 @@ def _chain() -> region_graph.Level:
         (np.array([0.5, 0.006]), [0]),  # of no size between: the click's own atom, which the store's small instance fits
         (np.array([0.05]), [0, 1]),  # no region of a stored size: the most stable one still
         (np.array([0.0082] + [0.5] * 19), [0, 1]),  # the seeds' size is one stray instance's of 20: not a size the part has
+        (np.array([0.006, 0.5, 0.45]), [0, 1]),  # ... nor one stray's of three (a 0.28% door beside doors of 20-26%)
     ],
 )
 def test_a_first_click_takes_the_stable_region_of_a_stored_instances_size(sizes, atoms):
