@@ -28,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clicks", type=int, default=30, help="clicks to time (median reported; at least 20)")
     parser.add_argument("--loads", type=int, default=5, help="cold loads to time (median reported)")
     parser.add_argument("--json", dest="json_path", default=None,
-                        help="write {points, drawn, click_to_recolor_ms, click_cpu_ms, region_click_ms, region_click_cpu_ms, load_ms, load_cpu_ms, first_load_ms, superpoints_s, prepare_s, prepare_stall_ms, peak_rss_mb, cut_worker_peak_mb}")
+                        help="write {points, drawn, click_to_recolor_ms, click_cpu_ms, region_click_ms, region_click_cpu_ms, region_click_sized_ms, load_ms, load_cpu_ms, first_load_ms, superpoints_s, prepare_s, prepare_stall_ms, peak_rss_mb, cut_worker_peak_mb}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -91,6 +91,9 @@ def run(args: argparse.Namespace) -> int:
             timed = [ms for ms, changed in zip(studio.click_ms, studio.click_changed) if changed]
             timed_cpu = [ms for ms, changed in zip(studio.click_cpu_ms, studio.click_changed) if changed]
             region_ms = _region_clicks(client, studio, view, rays)
+            plain_cpu = len(studio.region_cpu_ms)
+            view.session.set_sizes(_own_sizes(scan, view.session.parts))  # as a store holding this shape would give
+            sized_ms = _region_clicks(client, studio, view, rays, warm=False)
 
             load_ms, load_rt, load_cpu = [], [], []
             for _ in range(args.loads):
@@ -130,7 +133,8 @@ def run(args: argparse.Namespace) -> int:
         "peak_rss_mb": round(peak_mb),
         "cut_worker_peak_mb": None if worker_mb is None else round(worker_mb),
         "region_click_ms": round(statistics.median(region_ms), 2),
-        "region_click_cpu_ms": round(statistics.median(studio.region_cpu_ms), 2),
+        "region_click_cpu_ms": round(statistics.median(studio.region_cpu_ms[:plain_cpu]), 2),
+        "region_click_sized_ms": round(statistics.median(sized_ms), 2),
     }
     load_target = 2000 if scan.n >= 1_000_000 else 1000
     print(f"points                      {scan.n:,} ({view.draw.m:,} drawn)")
@@ -141,6 +145,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"click round trip (client)   median {statistics.median(round_trips):.1f} ms")
     print(f"region click -> recolor     median {result['region_click_ms']:.1f} ms ({result['region_click_cpu_ms']:.1f} ms CPU)"
           f" over {len(region_ms)} region clicks (target <= 50)")
+    print(f"... with the store's sizes  median {result['region_click_sized_ms']:.1f} ms over {len(sized_ms)} region clicks"
+          " (a first click tries finer levels for a region of a stored instance's size: pipeline.region.SIZE_LEVELS)")
     print(f"load -> scan queued         median {result['load_ms']:.0f} ms over {len(load_ms)} cold loads, "
           f"{result['load_cpu_ms']:.0f} ms cpu (target <= {load_target})")
     print(f"load round trip (client)    median {statistics.median(load_rt):.0f} ms")
@@ -164,16 +170,30 @@ atomic_write_bytes(path.with_suffix(".json"), json.dumps({"category": "Chair", "
 """
 
 
-def _region_clicks(client, studio, view, rays) -> list[float]:
+def _own_sizes(scan, parts) -> dict[int, np.ndarray]:
+    """The instance shares a prompt tuned on this very scan would carry (pipeline.instances), by
+    index into the session's `parts`: what `EditSession.set_sizes` gets after Propose."""
+    import numpy as np
+
+    from pipeline.instances import instance_shares
+
+    if scan.sem is None:
+        return {}
+    table = instance_shares([(scan.sem, scan.ins)], scan.parts)
+    return {j: np.asarray(table[p], np.float64) for j, p in enumerate(parts) if p in table}
+
+
+def _region_clicks(client, studio, view, rays, warm: bool = True) -> list[float]:
     """Region clicks (the default tool), once the session's region levels are ready: a click on a
     new instance, then a Ctrl-click on it, in turn; handler time of the clicks that changed labels."""
     client.set_value("Tool", "region")
     client.wait(lambda: view.tool == "region", 30, "the region tool")
-    t0 = time.perf_counter()
-    client.wait(lambda: bool(view.session.levels), 600, "the region levels")
-    print(f"region levels ready {time.perf_counter() - t0:.1f} s after the clicks above (background, once per scan)")
-    view.session.region_click(0, 0)  # the first click builds the level graphs if the warm-up has not
-    view.session.undo()
+    if warm:
+        t0 = time.perf_counter()
+        client.wait(lambda: bool(view.session.levels), 600, "the region levels")
+        print(f"region levels ready {time.perf_counter() - t0:.1f} s after the clicks above (background, once per scan)")
+        view.session.region_click(0, 0)  # the first click builds the level graphs if the warm-up has not
+        view.session.undo()
     start = len(studio.click_ms)
     for k, (origin, direction) in enumerate(rays):
         if k % 2 == 0:
