@@ -7,10 +7,11 @@
 the same orders, `app.commands.simulate_region.simulate_regions` into an empty store per order)
 and, by wrapping `app.annotator.annotate_regions` and `pipeline.borders.prompt_meta` (no product
 code changes), writes every store session's start state under DIR/C: the proposal (sem, ins), the
-detector's probabilities, the border model text, the store's instance sizes (region.SIZE_TOL), the superpoint levels of each shape, the clicks
-the session took, and each border model's fit inputs (the stored shapes as the tune saw them, so a
-model can be fitted again with other `borders.*` constants). npz and json only. From-nothing
-labelings (`scratch_clicks`) are skipped unless `--scratch`: they do not depend on the store.
+detector's probabilities, the border model text, the store's instance sizes (region.SIZE_TOL),
+the superpoint levels of each shape, the clicks the session took, and each border model's fit
+inputs (the stored shapes as the tune saw them, so a model can be fitted again with other
+`borders.*` constants). npz and json only. From-nothing labelings (`scratch_clicks`) are skipped
+unless `--scratch`: they do not depend on the store.
 
 `replay` rebuilds each session (the scan from the data file, its kNN edges recomputed; levels,
 proposal, probabilities and model from the capture), runs `annotate_regions` again and prints
