@@ -81,7 +81,18 @@ def shares_of(prompt, parts) -> dict[int, np.ndarray]:
     """{index into `parts`: the stored instance shares a prompt carries for it} ({} for a prompt
     without them, e.g. one tuned before they were kept, or another detector's)."""
     meta = getattr(prompt, "meta", None) or {}
-    table = meta.get(SHARES_KEY)
+    return _by_index(meta.get(SHARES_KEY), parts)
+
+
+def stored_shares(shapes: list[tuple[np.ndarray, np.ndarray | None]], parts, asked=None) -> dict[int, np.ndarray]:
+    """What `shares_of(prompt, asked)` reads from a prompt tuned on `shapes` ((sem, ins) each, sem
+    indexing `parts`; `asked` defaults to `parts`), without tuning one: the sizes a session gets
+    (`EditSession.set_sizes`) in the dev tools and benchmarks that need a store's sizes but no detector."""
+    return _by_index(instance_shares(shapes, parts), parts if asked is None else asked)
+
+
+def _by_index(table, parts) -> dict[int, np.ndarray]:
+    """A meta table {part name: [share, ...]} by index into `parts`, dropping malformed entries."""
     if not isinstance(table, dict):
         return {}
     out = {}

@@ -25,10 +25,9 @@ CATEGORIES = ("Table", "StorageFurniture", "Refrigerator", "Oven", "Bottle")  # 
 
 def sizes_from(shapes, parts) -> dict[int, np.ndarray]:
     """The size prior a prompt tuned on `shapes` carries, read as Propose reads it."""
-    from pipeline.detectors.base import Prompt
-    from pipeline.instances import SHARES_KEY, instance_shares, shares_of
+    from pipeline.instances import stored_shares
 
-    return shares_of(Prompt(tensors={}, meta={SHARES_KEY: instance_shares([(s.sem, s.ins) for s in shapes], parts)}), parts)
+    return stored_shares([(s.sem, s.ins) for s in shapes], parts)
 
 
 def label(scan, sizes: dict[int, np.ndarray] | None):

@@ -171,16 +171,11 @@ atomic_write_bytes(path.with_suffix(".json"), json.dumps({"category": "Chair", "
 
 
 def _own_sizes(scan, parts) -> dict[int, np.ndarray]:
-    """The instance shares a prompt tuned on this very scan would carry (pipeline.instances), by
-    index into the session's `parts`: what `EditSession.set_sizes` gets after Propose."""
-    import numpy as np
+    """The sizes a prompt tuned on this very scan would hand the session after Propose
+    (pipeline.instances.stored_shares), by index into the session's `parts`."""
+    from pipeline.instances import stored_shares
 
-    from pipeline.instances import instance_shares
-
-    if scan.sem is None:
-        return {}
-    table = instance_shares([(scan.sem, scan.ins)], scan.parts)
-    return {j: np.asarray(table[p], np.float64) for j, p in enumerate(parts) if p in table}
+    return {} if scan.sem is None else stored_shares([(scan.sem, scan.ins)], scan.parts, parts)
 
 
 def _region_clicks(client, studio, view, rays, warm: bool = True) -> list[float]:
