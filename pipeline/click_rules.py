@@ -3,7 +3,8 @@
 A solve answers "which region does this seed select"; these rules decide what of it a click may
 take or give back: a further click's claim stops halfway to the clicks of the other sign
 (`nearer`, VORONOI), reaches only as far as a missed strip is thick (`near_instance`, BAND;
-`near_click`, NEAR_CLICK, where the finest atom is too big), frees what an earlier Ctrl-click took
+`near_click`, NEAR_CLICK, where the finest atom is too big), lets the instance's re-solve add
+beyond the click's own piece only what lies near the click (ADD_REACH), frees what an earlier Ctrl-click took
 nearer to it (UNREMOVE); a Ctrl-click on a proposal never clicked keeps its far end
 (`farthest_point`, ANCHOR); a planar region takes its raised frame (`lip`, LIP...). They are
 geometry on the points only (no graph solve), each the answer to a measured failure: the
@@ -32,6 +33,7 @@ LIP_OUTSIDE = False  # ... only outside the region's outline (its convex hull in
 LIP_PLANAR = 0.7  # ... where at least this share of the region faces along its main normal (|cos| > 0.9)
 BAND = 2.5  # a further click adds only what lies within BAND times its distance to the instance (near_instance; 0: off)
 UNREMOVE = True  # a further click frees what earlier Ctrl-clicks removed that lies nearer to it than to them (the REMOVED price and FIX_REMOVED; False: kept out)
+ADD_REACH = 8.0  # a further click's re-solve adds, beyond the click's own piece, only what lies within this many times the click's distance to the instance (near_click; 0: off)
 
 
 def nearer(xyz: np.ndarray, point: int, others: np.ndarray, among: np.ndarray) -> np.ndarray:

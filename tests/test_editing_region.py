@@ -358,3 +358,41 @@ def test_the_stored_instance_sizes_of_the_clicked_part_reach_a_click_and_not_a_c
     s.set_sizes(None)
     s.region_click(int(seed_of(scan, (box == 1) & (patch % 100 // 4 == 4))[0]), part=0)
     assert seen[-1] is None
+
+
+@pytest.mark.parametrize("reach", [2.5, 0.0])
+def test_a_further_click_whose_re_solve_floods_adds_only_what_lies_near_the_click(monkeypatch, reach):
+    """click_rules.ADD_REACH: a click on a missed strip of a nearly whole door had its re-solve run
+    on over the cabinet (StorageFurniture_41004, 7,446 -> 21,290 points, IoU 0.90 -> 0.34)."""
+    import app.editing
+    from pipeline import click_rules
+    from pipeline.superpoints import Superpoints, adjacency, knn_edges
+
+    monkeypatch.setattr(click_rules, "ADD_REACH", reach)
+    scan, _, _, grid = plane()
+    x = scan.xyz
+    panel = (grid[:, 0] < 0.4) & (grid[:, 1] < 0.4)
+    beside = (grid[:, 0] >= 0.4) & (grid[:, 1] < 0.4)
+    labels = np.where(panel, 0, np.where(beside, 1, 2)).astype(np.int32)
+    s = EditSession(scan, Superpoints(labels, adjacency(labels, knn_edges(x, 10))), parts=("door",))
+    inst = s.region_click(int(seed_of(scan, panel)[0]), part=0)
+    held = s.ins == inst
+    real = app.editing.region_of
+
+    def flood(*a, **kw):  # the re-solve of a further click taking the whole scan
+        mask, price = real(*a, **kw)
+        return np.ones_like(mask), price
+
+    monkeypatch.setattr(app.editing, "region_of", flood)
+    click = int(np.argmin(np.linalg.norm(grid - [0.45, 0.2], axis=1)))  # the middle of the missed strip 0.4 <= x < 0.5
+    d = np.linalg.norm(x[held] - x[click], axis=1).min()
+    s.region_click(click, part=0, instance=inst)
+    new = (s.ins == inst) & ~held
+    assert new[click]
+    if reach:
+        near_click = np.linalg.norm(x[new] - x[click], axis=1) <= reach * d + 1e-6
+        in_piece = cKDTree(x[held]).query(x[new])[0] <= click_rules.BAND * d + 1e-6  # the click's own piece (BAND)
+        assert (near_click | in_piece).all()
+        assert not new[grid[:, 1] > 0.8].any()  # the far side of the plane stays out
+    else:
+        assert new[grid[:, 1] > 0.8].all()
