@@ -225,7 +225,9 @@ class EditSession(History):
             if ball is not None:
                 mask = held | (mask & ball)
             if add and click_rules.ADD_REACH:  # the re-solve beyond the click's piece reaches only near the click (a missed strip's click ran on over the cabinet)
-                mask = held | (mask & (got | click_rules.near_click(self.scan.xyz, int(point), held, click_rules.ADD_REACH)))
+                beyond_piece = mask & ~held & ~got
+                if beyond_piece.any():
+                    mask = held | (mask & got) | click_rules.near_click(self.scan.xyz, int(point), held, click_rules.ADD_REACH, beyond_piece)
             if beyond is not None:  # ... nor what lies past the band, even where the seed's atom runs on
                 mask &= ~beyond
             if not negative and click_rules.ONLY_ADDS:

@@ -53,14 +53,20 @@ def nearer(xyz: np.ndarray, point: int, others: np.ndarray, among: np.ndarray) -
     return out
 
 
-def near_click(xyz: np.ndarray, point: int, held: np.ndarray, scale: float | None = None) -> np.ndarray:
-    """(N,) bool: the points within `scale` (NEAR_CLICK) times the click's distance to the instance
-    `held` (N,) bool. A click goes to the middle of what it means, so a missed piece adjoining the
-    instance reaches about that far; used where the click's finest atom is too big to add whole."""
+def near_click(xyz: np.ndarray, point: int, held: np.ndarray, scale: float | None = None, among: np.ndarray | None = None) -> np.ndarray:
+    """(N,) bool: the points (of `among` (N,) bool, default all) within `scale` (NEAR_CLICK) times
+    the click's distance to the instance `held` (N,) bool. A click goes to the middle of what it
+    means, so a missed piece adjoining the instance reaches about that far; used where the click's
+    finest atom is too big to add whole, and to bound a further click's re-solve (ADD_REACH)."""
     scale = NEAR_CLICK if scale is None else scale
-    x = xyz.astype(np.float64)
-    d = float(np.sqrt(((x[held] - x[point]) ** 2).sum(axis=1).min())) if held.any() else np.inf
-    return ((x - x[point]) ** 2).sum(axis=1) <= (scale * d) ** 2
+    at = xyz[point].astype(np.float64)
+    d = float(np.sqrt(((xyz[held].astype(np.float64) - at) ** 2).sum(axis=1).min())) if held.any() else np.inf
+    if among is None:
+        return ((xyz.astype(np.float64) - at) ** 2).sum(axis=1) <= (scale * d) ** 2
+    idx = np.flatnonzero(among)
+    out = np.zeros(len(xyz), bool)
+    out[idx[((xyz[idx].astype(np.float64) - at) ** 2).sum(axis=1) <= (scale * d) ** 2]] = True
+    return out
 
 
 def near_instance(xyz: np.ndarray, point: int, held: np.ndarray, among: np.ndarray, scale: float | None = None) -> np.ndarray:
