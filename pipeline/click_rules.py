@@ -61,11 +61,11 @@ def near_click(xyz: np.ndarray, point: int, held: np.ndarray, scale: float | Non
     scale = NEAR_CLICK if scale is None else scale
     at = xyz[point].astype(np.float64)
     d = float(np.sqrt(((xyz[held].astype(np.float64) - at) ** 2).sum(axis=1).min())) if held.any() else np.inf
+    inside = (((xyz if among is None else xyz[among]).astype(np.float64) - at) ** 2).sum(axis=1) <= (scale * d) ** 2
     if among is None:
-        return ((xyz.astype(np.float64) - at) ** 2).sum(axis=1) <= (scale * d) ** 2
-    idx = np.flatnonzero(among)
+        return inside
     out = np.zeros(len(xyz), bool)
-    out[idx[((xyz[idx].astype(np.float64) - at) ** 2).sum(axis=1) <= (scale * d) ** 2]] = True
+    out[among] = inside
     return out
 
 
